@@ -1,0 +1,34 @@
+# Two entry points (see README): `make demo` runs the paper's example, `make test` the tests.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+OUT ?= out
+
+.PHONY: demo test venv clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade --quiet pip
+
+$(VENV)/.installed-demo: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e .
+	touch $@
+
+$(VENV)/.installed-test: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e ".[test]"
+	touch $@
+
+venv: $(VENV)/.installed-test
+
+demo: $(VENV)/.installed-demo
+	$(BIN)/jaxverify simulate --scheme etc --x0 0.19,3.5 --steps 800 --vartheta 4,3,2,1 \
+	    --eps1 0.003 --eps2 0.002 --mu 0.05 --g 500 --alpha0 0 --xi1 "1,0;0,1" --xi2 "1,0;0,1" \
+	    --umax 0.7 --json $(OUT)/simulate_etc.json --plot $(OUT)/simulate_etc.png
+
+# pytest exits 5 when it collects no tests: that is a failure here.
+test: $(VENV)/.installed-test
+	$(BIN)/python -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
+
+clean:
+	rm -rf $(VENV) $(OUT)

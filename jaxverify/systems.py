@@ -1,0 +1,332 @@
+"""Plant (sys), IQC filter (fil), and the augmented loop (aug); the pendulum of Section 5.
+
+Shapes follow the paper: state ``x`` in R^n, input ``u`` in R^m, uncertainty input ``nu`` in
+R^v and output ``omega`` in R^w, filter state ``xi`` in R^psi, filter output ``r`` in
+R^kappa, augmented state ``eta = Col(x, xi)`` in R^z with ``z = n + psi``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxverify._pytree import has_shape, is_concrete, pytree_dataclass, static_field
+from jaxverify.errors import SettingError, ShapeError
+
+SCHUR_TOL = 1e-12  # spectral radius of A_Phi must be below 1 - SCHUR_TOL
+
+
+def _check_shape(name: str, value, shape: tuple[int, ...]) -> None:
+    if has_shape(value) and tuple(value.shape) != tuple(shape):
+        raise ShapeError(f"expected {name} of shape {tuple(shape)}, got {tuple(value.shape)}")
+
+
+def x_minus_sin_x(nu):
+    """The pendulum's uncertainty ``omega = nu - sin(nu)`` (Section 5)."""
+    return nu - jnp.sin(nu)
+
+
+@pytree_dataclass
+class Plant:
+    """The nominal plant Gamma of (sys) and its uncertainty Theta of (un).
+
+    Attributes:
+        A_Gamma, B_Gamma, F_Gamma: ``x(k+1) = A x + B u + F omega``.
+        C_Gamma, D_Gamma, G_Gamma: ``nu(k) = C x + D u + G omega``.
+        theta: the true nonlinearity ``omega = theta(nu)`` used in simulation.
+        nu_bound: ``|nu| <= nu_bound`` is the range where the IQC holds (None: everywhere).
+    """
+
+    A_Gamma: jnp.ndarray
+    B_Gamma: jnp.ndarray
+    F_Gamma: jnp.ndarray
+    C_Gamma: jnp.ndarray
+    D_Gamma: jnp.ndarray
+    G_Gamma: jnp.ndarray
+    theta: Callable = static_field(default=x_minus_sin_x)
+    nu_bound: float | None = static_field(default=None)
+
+    def __post_init__(self):
+        if not all(has_shape(getattr(self, f)) for f in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma")):
+            return
+        n, m, w = self.A_Gamma.shape[0], self.B_Gamma.shape[-1], self.F_Gamma.shape[-1]
+        v = self.C_Gamma.shape[0]
+        for name, shape in (
+            ("A_Gamma", (n, n)),
+            ("B_Gamma", (n, m)),
+            ("F_Gamma", (n, w)),
+            ("C_Gamma", (v, n)),
+            ("D_Gamma", (v, m)),
+            ("G_Gamma", (v, w)),
+        ):
+            _check_shape(name, getattr(self, name), shape)
+        if is_concrete(self.G_Gamma) and np.any(np.asarray(self.G_Gamma) != 0):
+            raise SettingError(
+                "G_Gamma must be zero: with omega feeding nu directly the loop has an algebraic "
+                "loop, which the paper excludes (Section 2)"
+            )
+
+    @property
+    def n(self) -> int:
+        return self.A_Gamma.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.B_Gamma.shape[1]
+
+    @property
+    def w(self) -> int:
+        return self.F_Gamma.shape[1]
+
+    @property
+    def v(self) -> int:
+        return self.C_Gamma.shape[0]
+
+
+@pytree_dataclass
+class IQCFilter:
+    """The virtual filter Phi_Theta of (fil) with its multiplier M_Theta of (iqc).
+
+    ``xi(k+1) = A_Phi xi + B_Phi nu + F_Phi omega``, ``r = C_Phi xi + D_Phi nu + G_Phi omega``,
+    and the IQC ``sum_k r^T M_Theta r >= 0``. ``blocks`` lists the sizes of ``r`` of the
+    IQCs stacked here; in a certificate each block's multiplier is scaled by its own
+    ``lambda >= 0``.
+    """
+
+    A_Phi: jnp.ndarray
+    B_Phi: jnp.ndarray
+    F_Phi: jnp.ndarray
+    C_Phi: jnp.ndarray
+    D_Phi: jnp.ndarray
+    G_Phi: jnp.ndarray
+    M_Theta: jnp.ndarray
+    blocks: tuple[int, ...] = static_field(default=())
+    names: tuple[str, ...] = static_field(default=())
+
+    def __post_init__(self):
+        if not all(has_shape(getattr(self, f)) for f in ("A_Phi", "B_Phi", "F_Phi", "C_Phi")):
+            return
+        psi, v, w = self.A_Phi.shape[0], self.B_Phi.shape[-1], self.F_Phi.shape[-1]
+        kappa = self.C_Phi.shape[0]
+        for name, shape in (
+            ("A_Phi", (psi, psi)),
+            ("B_Phi", (psi, v)),
+            ("F_Phi", (psi, w)),
+            ("C_Phi", (kappa, psi)),
+            ("D_Phi", (kappa, v)),
+            ("G_Phi", (kappa, w)),
+            ("M_Theta", (kappa, kappa)),
+        ):
+            _check_shape(name, getattr(self, name), shape)
+        if self.blocks and sum(self.blocks) != kappa:
+            raise ShapeError(f"expected IQC blocks summing to kappa = {kappa}, got {self.blocks}")
+        if is_concrete(self.A_Phi) and psi > 0:
+            radius = float(np.max(np.abs(np.linalg.eigvals(np.asarray(self.A_Phi)))))
+            if radius >= 1.0 - SCHUR_TOL:
+                raise SettingError(
+                    f"A_Phi must be Schur (spectral radius < 1), got spectral radius {radius:.6g}"
+                )
+
+    @property
+    def psi(self) -> int:
+        return self.A_Phi.shape[0]
+
+    @property
+    def kappa(self) -> int:
+        return self.C_Phi.shape[0]
+
+
+def sector_iqc(lower: float, upper: float, v: int = 1) -> IQCFilter:
+    """Pointwise sector IQC for ``omega = theta(nu)`` in ``Sec[lower, upper]``, elementwise.
+
+    ``r = Col(nu, omega)`` (no filter state) and ``r^T M r = 2 (omega - lower nu)^T
+    (upper nu - omega) >= 0`` at every step.
+    """
+    if lower > upper:
+        raise SettingError(f"expected sector lower <= upper, got [{lower}, {upper}]")
+    eye = np.eye(v)
+    M = np.block(
+        [[-2.0 * lower * upper * eye, (lower + upper) * eye], [(lower + upper) * eye, -2.0 * eye]]
+    )
+    return IQCFilter(
+        A_Phi=jnp.zeros((0, 0)),
+        B_Phi=jnp.zeros((0, v)),
+        F_Phi=jnp.zeros((0, v)),
+        C_Phi=jnp.zeros((2 * v, 0)),
+        D_Phi=jnp.asarray(np.vstack([eye, np.zeros((v, v))])),
+        G_Phi=jnp.asarray(np.vstack([np.zeros((v, v)), eye])),
+        M_Theta=jnp.asarray(M),
+        blocks=(2 * v,),
+        names=("sector",),
+    )
+
+
+def off_by_one_iqc(l_s: float, m_s: float = 0.0) -> IQCFilter:
+    """Off-by-one IQC (Lessard et al. 2016, Lemma 8) for a scalar nonlinearity.
+
+    Section 5's filter: ``A_Phi = 0, B_Phi = -l_s, F_Phi = 1, C_Phi = Col(1, 0),
+    D_Phi = Col(l_s, -m_s), G_Phi = Col(-1, 1)``, ``M_Theta = [[0, 1], [1, 0]]``. Lemma 8 needs
+    ``theta`` slope-restricted in ``[m_s, l_s]``: pass the slope bounds, not the sector.
+    """
+    if m_s > l_s:
+        raise SettingError(f"expected slope bounds m_s <= l_s, got m_s = {m_s}, l_s = {l_s}")
+    return IQCFilter(
+        A_Phi=jnp.zeros((1, 1)),
+        B_Phi=jnp.asarray([[-l_s]]),
+        F_Phi=jnp.asarray([[1.0]]),
+        C_Phi=jnp.asarray([[1.0], [0.0]]),
+        D_Phi=jnp.asarray([[l_s], [-m_s]]),
+        G_Phi=jnp.asarray([[-1.0], [1.0]]),
+        M_Theta=jnp.asarray([[0.0, 1.0], [1.0, 0.0]]),
+        blocks=(2,),
+        names=("off_by_one",),
+    )
+
+
+def combine_iqcs(*filters: IQCFilter) -> IQCFilter:
+    """Stack several IQCs of the same uncertainty into one filter (block-diagonal)."""
+    if not filters:
+        raise SettingError("expected at least one IQC filter to combine")
+
+    def blockdiag(mats):
+        rows = sum(m.shape[0] for m in mats)
+        cols = sum(m.shape[1] for m in mats)
+        out = np.zeros((rows, cols))
+        i = j = 0
+        for mat in mats:
+            out[i : i + mat.shape[0], j : j + mat.shape[1]] = np.asarray(mat)
+            i, j = i + mat.shape[0], j + mat.shape[1]
+        return jnp.asarray(out)
+
+    def stack(mats):
+        return jnp.asarray(np.vstack([np.asarray(m) for m in mats]))
+
+    return IQCFilter(
+        A_Phi=blockdiag([f.A_Phi for f in filters]),
+        B_Phi=stack([f.B_Phi for f in filters]),
+        F_Phi=stack([f.F_Phi for f in filters]),
+        C_Phi=blockdiag([f.C_Phi for f in filters]),
+        D_Phi=stack([f.D_Phi for f in filters]),
+        G_Phi=stack([f.G_Phi for f in filters]),
+        M_Theta=blockdiag([f.M_Theta for f in filters]),
+        blocks=tuple(b for f in filters for b in (f.blocks or (f.kappa,))),
+        names=tuple(nm for f in filters for nm in (f.names or ("iqc",))),
+    )
+
+
+@pytree_dataclass
+class Loop:
+    """The augmented system (aug): ``eta(k+1) = A eta + B u_bar``, ``r = C eta + D u_bar``.
+
+    ``u_bar = Col(u, omega)``. Keeps the plant and filter it was built from.
+    """
+
+    A: jnp.ndarray
+    B: jnp.ndarray
+    C: jnp.ndarray
+    D: jnp.ndarray
+    plant: Plant
+    iqc: IQCFilter
+
+    @property
+    def n(self) -> int:
+        return self.plant.n
+
+    @property
+    def z(self) -> int:
+        return self.plant.n + self.iqc.psi
+
+
+def augment(plant: Plant, iqc: IQCFilter) -> Loop:
+    """Build the augmented system (aug) from the plant (sys) and the filter (fil)."""
+    if iqc.B_Phi.shape[1] != plant.v or iqc.F_Phi.shape[1] != plant.w:
+        raise ShapeError(
+            f"expected an IQC filter for nu in R^{plant.v}, omega in R^{plant.w}; got B_Phi "
+            f"{tuple(iqc.B_Phi.shape)}, F_Phi {tuple(iqc.F_Phi.shape)}"
+        )
+    n, psi = plant.n, iqc.psi
+    A = jnp.block(  # (aug)
+        [
+            [plant.A_Gamma, jnp.zeros((n, psi))],
+            [iqc.B_Phi @ plant.C_Gamma, iqc.A_Phi],
+        ]
+    )
+    B = jnp.block(
+        [
+            [plant.B_Gamma, plant.F_Gamma],
+            [iqc.B_Phi @ plant.D_Gamma, iqc.B_Phi @ plant.G_Gamma + iqc.F_Phi],
+        ]
+    )
+    C = jnp.hstack([iqc.D_Phi @ plant.C_Gamma, iqc.C_Phi])
+    D = jnp.hstack([iqc.D_Phi @ plant.D_Gamma, iqc.D_Phi @ plant.G_Gamma + iqc.G_Phi])
+    return Loop(A=A, B=B, C=C, D=D, plant=plant, iqc=iqc)
+
+
+def step(loop: Loop, eta, u):
+    """One step of the loop with the true nonlinearity: returns ``(eta(k+1), omega(k))``.
+
+    ``nu = C_Gamma x + D_Gamma u`` (G_Gamma = 0), ``omega = theta(nu)``, then (aug).
+    """
+    plant = loop.plant
+    x = eta[: plant.n]
+    nu = plant.C_Gamma @ x + plant.D_Gamma @ u
+    omega = plant.theta(nu)
+    return loop.A @ eta + loop.B @ jnp.concatenate([u, omega]), omega
+
+
+def pendulum_sector(phi: float) -> tuple[float, float]:
+    """Sector ``[0, (phi - sin phi)/phi]`` of ``x1 - sin x1`` on ``|x1| <= phi``."""
+    return 0.0, float((phi - np.sin(phi)) / phi)
+
+
+def pendulum_slope(phi: float) -> tuple[float, float]:
+    """Slope bounds ``[0, 1 - cos phi]`` of ``x1 - sin x1`` on ``|x1| <= phi``."""
+    return 0.0, float(1.0 - np.cos(phi))
+
+
+PROFILES = ("sound", "paper")
+
+
+def pendulum_plant(
+    Ts: float = 0.01, g: float = 9.8, l: float = 0.5, mu: float = 0.05, m: float = 0.15,
+    phi: float = 0.73,
+) -> Plant:
+    """The Euler-discretised inverted pendulum of Section 5 as (sys)."""
+    for name, value in (("Ts", Ts), ("g", g), ("l", l), ("m", m), ("phi", phi)):
+        if not value > 0:
+            raise SettingError(f"expected pendulum {name} > 0, got {value}")
+    c = Ts / (m * l**2)
+    return Plant(
+        A_Gamma=jnp.asarray([[1.0, Ts], [Ts * g / l, 1.0 - mu * c]]),
+        B_Gamma=jnp.asarray([[0.0], [c]]),
+        F_Gamma=jnp.asarray([[0.0], [-Ts * g / l]]),
+        C_Gamma=jnp.asarray([[1.0, 0.0]]),
+        D_Gamma=jnp.zeros((1, 1)),
+        G_Gamma=jnp.zeros((1, 1)),
+        theta=x_minus_sin_x,
+        nu_bound=float(phi),
+    )
+
+
+def pendulum(
+    Ts: float = 0.01, g: float = 9.8, l: float = 0.5, mu: float = 0.05, m: float = 0.15,
+    phi: float = 0.73, profile: str = "sound", with_sector: bool = False,
+) -> Loop:
+    """The pendulum loop of Section 5 with its off-by-one IQC filter.
+
+    Args:
+        profile: ``"sound"`` puts the slope bound ``1 - cos phi`` into the off-by-one filter
+            (Lemma 8 needs the slope); ``"paper"`` puts the sector value ``(phi - sin phi)/phi``
+            there, as the paper does (DESIGN.md item 2).
+        with_sector: also stack the pointwise sector IQC (sound in both profiles).
+    """
+    if profile not in PROFILES:
+        raise SettingError(f"expected profile in {PROFILES}, got {profile!r}")
+    plant = pendulum_plant(Ts=Ts, g=g, l=l, mu=mu, m=m, phi=phi)
+    m_s, l_s = pendulum_slope(phi) if profile == "sound" else pendulum_sector(phi)
+    iqc = off_by_one_iqc(l_s=l_s, m_s=m_s)
+    if with_sector:
+        iqc = combine_iqcs(iqc, sector_iqc(*pendulum_sector(phi)))
+    return augment(plant, iqc)
