@@ -1,0 +1,331 @@
+"""Monte-Carlo validation, empirical RoA, falsifier and certificate validation (validate.py,
+_falsify.py), on pendulum loops with linear controllers whose behaviour is known."""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from jaxverify import validate
+from jaxverify._falsify import SCORES, falsify
+from jaxverify.certificates._result import Certificate
+from jaxverify.errors import CertificateFormatError, SettingError
+from jaxverify.network import forward, network_from_weights, preactivations
+from jaxverify.simulate import CONVERGE_TOL, rollout
+from jaxverify.systems import pendulum
+from jaxverify.triggers import DynamicEventTrigger, Periodic, SelfTrigger
+
+BOUNDARY_TOL = 1e-12  # float64: x^T P1 x = 1 on the boundary samples
+PHI = 0.73
+STEPS = 400  # Monte-Carlo rollouts: the LQR loop below converges to 1e-3 in ~250 steps
+FALSIFY_STEPS = 150
+SMALL_X1 = 0.1  # |x1| extent of the benign ellipse: the nonlinearity is ~x1^3/6 there
+ETC = {"eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "Xi1": np.eye(2), "Xi2": np.eye(2)}
+
+
+def lqr(A, B, Q, R, iters=20000):
+    P = np.eye(A.shape[0])
+    for _ in range(iters):
+        K = np.linalg.solve(B.T @ P @ B + R, B.T @ P @ A)
+        P = Q + A.T @ P @ (A - B @ K)
+    return K
+
+
+@pytest.fixture
+def setup(x64):
+    """Pendulum, LQR gain ``u = -K x`` (closed-loop eigenvalues 0.97, 0.44), and the
+    closed loop's Lyapunov ellipse scaled to ``|x1| <= x1_extent``."""
+    loop = pendulum()
+    A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
+    K = lqr(A, B, np.diag([100.0, 10.0]), np.eye(1))
+    P_lyap = sla.solve_discrete_lyapunov((A - B @ K).T, np.eye(2))
+
+    def ellipse(x1_extent):
+        return P_lyap * np.linalg.inv(P_lyap)[0, 0] / x1_extent**2
+
+    return loop, K, ellipse
+
+
+def lyapunov_P(P1, xi_weight=1e-6):
+    P = np.zeros((3, 3))
+    P[:2, :2], P[2, 2] = P1, xi_weight
+    return P
+
+
+def small_tanh_net(K, width=6, seed=0):
+    """Bias-free tanh 2-w-w-1 net whose linearisation at 0 is ``-K``."""
+    rng = np.random.default_rng(seed)
+    W1 = rng.normal(size=(width, 2)) / np.sqrt(2)
+    W2 = rng.normal(size=(width, width)) / np.sqrt(width)
+    return network_from_weights([W1, W2, -K @ np.linalg.pinv(W2 @ W1)])
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.3, 1.0])
+def test_sample_ellipsoid_inside_and_on_boundary(x64, fraction):
+    rng = np.random.default_rng(1)
+    Q, _ = np.linalg.qr(rng.normal(size=(2, 2)))
+    P1 = Q @ np.diag([4.0, 0.25]) @ Q.T
+    N = 1000
+    x = validate.sample_ellipsoid(jax.random.key(0), P1, N, boundary_fraction=fraction)
+    level = np.einsum("ki,ij,kj->k", x, P1, x)
+    n_b = round(fraction * N)
+    assert x.shape == (N, 2) and x.dtype == np.float64
+    assert np.all(level <= 1 + BOUNDARY_TOL)
+    np.testing.assert_allclose(level[N - n_b:], 1.0, rtol=0, atol=BOUNDARY_TOL)
+    if N - n_b > 100:  # uniform in area: P(level <= 1/4) = 1/4
+        assert abs(np.mean(level[: N - n_b] <= 0.25) - 0.25) < 0.06
+        assert np.all(level[: N - n_b] < 1 - 1e-9)
+
+
+def test_sample_ellipsoid_rejects_bad_input(x64):
+    with pytest.raises(SettingError, match="boundary_fraction"):
+        validate.sample_ellipsoid(jax.random.key(0), np.eye(2), 10, boundary_fraction=1.5)
+    with pytest.raises(SettingError, match="positive-definite"):
+        validate.sample_ellipsoid(jax.random.key(0), -np.eye(2), 10)
+
+
+def test_linear_network_is_u_equals_Kx(x64, setup):
+    _, K, _ = setup
+    net = network_from_weights([-K])
+    x = np.array([[0.1, -0.2], [0.3, 0.05]])
+    np.testing.assert_allclose(forward(net, x), x @ -K.T, rtol=1e-14)
+    (p,) = preactivations(net, x)
+    np.testing.assert_allclose(p, x @ -K.T, rtol=1e-14)
+    assert net.widths == ()
+
+
+def test_monte_carlo_stable_loop_converges(setup):
+    """The LQR loop from its (small) Lyapunov ellipse, event-triggered with vartheta = 1
+    (the settings of test_validate_certificate_json, sharing its compilations)."""
+    loop, K, ellipse = setup
+    rep = validate.monte_carlo(loop, network_from_weights([-K]), DynamicEventTrigger(1, **ETC),
+                               ellipse(SMALL_X1), key=jax.random.key(0), samples=100,
+                               steps=STEPS, phi=PHI)
+    assert rep.diverged.count == 0 and rep.converged_fraction == 1.0
+    assert rep.x1_range.count == 0 and rep.alpha_negative.count == 0
+    assert not rep.preactivation.checked and not rep.input_limit.checked
+    assert rep.runs == 100 and rep.trajectories.x.shape == (8, STEPS + 1, 2)
+    assert 1 < rep.transmissions_mean < STEPS
+
+
+def test_monte_carlo_flipped_controller_diverges(setup):
+    loop, K, ellipse = setup
+    net = network_from_weights([K])  # u = +K x: destabilising
+    trig = DynamicEventTrigger(1, **ETC)
+    rep = validate.monte_carlo(loop, net, trig, ellipse(SMALL_X1), key=jax.random.key(0),
+                               samples=100, steps=STEPS, phi=PHI)
+    assert rep.diverged.count > 0
+    worst = rep.diverged.worst[0]
+    x_end = np.asarray(rollout(loop, net, trig, worst.x0, STEPS).x[-1])
+    assert not (np.all(np.isfinite(x_end)) and np.linalg.norm(x_end) <= CONVERGE_TOL)
+    assert worst.x0 @ ellipse(SMALL_X1) @ worst.x0 <= 1 + BOUNDARY_TOL
+
+
+def test_premise_counts_match_numpy_on_trajectories(setup):
+    """A big ellipse (|x1| up to 1.2 > phi), a tanh net, ETC over two varthetas: the flags
+    equal direct NumPy checks of the returned full trajectories. The paper's alpha update
+    drives alpha negative (DESIGN item 8), so that every check has failing runs."""
+    loop, K, ellipse = setup
+    net = small_tanh_net(K)
+    p_bar, u_lim = 0.5, 2.0
+    trigger = DynamicEventTrigger(1, **ETC, alpha_update="paper")
+    rep = validate.monte_carlo(
+        loop, net, trigger, ellipse(1.2), key=jax.random.key(3),
+        samples=64, steps=STEPS, varthetas=[1, 2], p_bar=p_bar, phi=PHI, u_max_assumed=u_lim,
+        n_trajectories=16)
+    assert rep.x1_range.count > 0 and rep.runs == 128
+    assert rep.preactivation.count > 0 and rep.input_limit.count > 0
+    assert rep.alpha_negative.count > 0 and rep.diverged.count == 0
+    assert rep.flags["x1_range"].shape == (2, 64)
+    assert rep.x1_range.per_vartheta[1] + rep.x1_range.per_vartheta[2] == rep.x1_range.count
+    tr = rep.trajectories
+    W1 = np.asarray(net.weights[0])
+    for k, (vi, i) in enumerate(zip(tr.vartheta_index, tr.index)):
+        x = tr.x[k]
+        np.testing.assert_array_equal(x[0], rep.x0s[i])
+        assert rep.flags["x1_range"][vi, i] == np.any(np.abs(x[:, 0]) > PHI)
+        assert rep.flags["preactivation"][vi, i] == np.any(np.abs(x @ W1.T) > p_bar)
+        sent = np.abs(tr.u_raw[k][tr.transmitted[k]])
+        assert rep.flags["input_limit"][vi, i] == np.any(sent > u_lim)
+        assert rep.flags["alpha_negative"][vi, i] == np.any(tr.alpha[k] < 0)
+    for w in rep.x1_range.worst:  # the step is the first violation, found by re-simulation
+        v = rep.x1_range.bound
+        trig = dataclasses.replace(trigger, vartheta=w.vartheta)
+        x1 = np.asarray(rollout(loop, net, trig, w.x0, STEPS).x[:, 0])
+        assert w.step == int(np.flatnonzero(np.abs(x1) > v)[0])
+        assert w.value == pytest.approx(np.max(np.abs(x1)) - v, abs=1e-12)
+
+
+def test_monte_carlo_self_triggered(setup):
+    loop, K, ellipse = setup
+    trig = SelfTrigger(0.2, 0.1, 5, np.eye(2), np.eye(2))
+    rep = validate.monte_carlo(loop, network_from_weights([-K]), trig, ellipse(SMALL_X1),
+                               key=jax.random.key(0), samples=50, steps=STEPS, phi=PHI)
+    assert rep.varthetas is None and rep.flags["diverged"].shape == (50,)
+    assert rep.diverged.count == 0 and 1 < rep.transmissions_mean < STEPS
+
+
+def test_monte_carlo_float32_samples_stay_inside():
+    """float32 rollouts: the reported (= simulated) initial states are inside the ellipsoid,
+    boundary samples within a few float32 ulps of it."""
+    loop = pendulum()
+    A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
+    K = lqr(A, B, np.diag([100.0, 10.0]), np.eye(1))
+    P1 = np.diag([1 / 0.1**2, 1 / 0.5**2])
+    rep = validate.monte_carlo(loop, network_from_weights([-K.astype(np.float32)]),
+                               Periodic(1), P1, key=jax.random.key(0), samples=64, steps=50,
+                               boundary_fraction=0.5, n_trajectories=0)
+    level = np.einsum("ki,ij,kj->k", rep.x0s, P1, rep.x0s)
+    assert np.all(level <= 1.0) and np.all(level[32:] > 1 - 1e-5)
+    assert np.all(rep.x0s == rep.x0s.astype(np.float32))
+
+
+def test_validation_needs_alpha0_zero(setup):
+    loop, K, ellipse = setup
+    trig = DynamicEventTrigger(1, **ETC, alpha0=5e6)
+    with pytest.raises(SettingError, match="alpha0"):
+        validate.monte_carlo(loop, network_from_weights([-K]), trig, ellipse(SMALL_X1),
+                             key=jax.random.key(0), samples=4, steps=5)
+    with pytest.raises(SettingError, match="alpha0"):
+        falsify(loop, network_from_weights([-K]), trig, lyapunov_P(ellipse(SMALL_X1)),
+                ellipse(SMALL_X1), key=jax.random.key(0), steps=5)
+
+
+def test_empirical_roa(setup):
+    loop, K, ellipse = setup
+    P1 = ellipse(SMALL_X1)
+    roa = validate.empirical_roa(loop, network_from_weights([-K]), DynamicEventTrigger(1, **ETC),
+                                 P1, grid=9, steps=STEPS, varthetas=[1, 2])
+    assert roa.mask.shape == (9, 9) and roa.fraction == 1.0
+    assert roa.area == pytest.approx(np.prod(roa.box[:, 1] - roa.box[:, 0]))
+    assert roa.certified_to_empirical == pytest.approx(roa.certified_area / roa.area)
+    half = np.sqrt(np.diag(np.linalg.inv(P1)))
+    np.testing.assert_allclose(roa.box[:, 1], 1.5 * half)
+    assert roa.ellipse_points > 0 and roa.ellipse_not_converged == 0
+
+
+def _check_reproduces(loop, net, trigger, P, P1, ce):
+    """An independent re-simulation + NumPy scoring of a reported counterexample."""
+    assert ce.x0 @ P1 @ ce.x0 <= 1.0
+    trig = trigger if ce.vartheta is None else dataclasses.replace(trigger, vartheta=ce.vartheta)
+    tr = rollout(loop, net, trig, ce.x0, FALSIFY_STEPS)
+    x, eta = np.asarray(tr.x), np.asarray(tr.eta)
+    if ce.score == "x1_range":
+        assert not np.all(np.abs(x[:, 0]) <= PHI)
+    else:  # sampling instants k = j vartheta, j >= 1
+        V = np.einsum("ki,ij,kj->k", eta, P, eta)
+        ref = V[0] if ce.score == "lyapunov_growth" else 1.0
+        assert not np.all(V[ce.vartheta::ce.vartheta] <= ref)
+
+
+def test_falsifier_finds_and_confirms_counterexamples(setup):
+    loop, K, ellipse = setup
+    P1 = ellipse(SMALL_X1)
+    P = lyapunov_P(P1)
+    kw = {"key": jax.random.key(0), "starts": 16, "iterations": 15, "phi": PHI,
+          "steps": FALSIFY_STEPS}
+    benign = falsify(loop, network_from_weights([-K]), Periodic(1), P, P1, **kw)
+    assert not benign.found and benign.counterexamples == ()
+    assert set(benign.best_violation) == {"x1_range", "lyapunov_growth", "lyapunov_level"}
+    assert all(v < 0 for v in benign.best_violation.values())
+
+    flipped = network_from_weights([K])
+    bad = falsify(loop, flipped, Periodic(1), P, P1, **kw)
+    assert bad.found and {c.score for c in bad.counterexamples} == set(bad.best_violation)
+    for ce in bad.counterexamples:
+        _check_reproduces(loop, flipped, Periodic(1), P, P1, ce)
+
+    # a stable loop, but the ellipse crosses |x1| = phi: the premise fails (event-triggered,
+    # two varthetas: the settings of test_validate_certificate_json, sharing its compilation)
+    P1_big = ellipse(1.0)
+    etc = DynamicEventTrigger(1, **ETC)
+    wide = falsify(loop, network_from_weights([-K]), etc, lyapunov_P(P1_big), P1_big,
+                   varthetas=[1, 2], **kw)
+    assert wide.varthetas == (1, 2)
+    assert wide.best_violation["x1_range"] > 0.2  # the boundary reaches |x1| = 1.0
+    assert any(c.score == "x1_range" for c in wide.counterexamples)
+    assert {c.vartheta for c in wide.counterexamples} <= {1, 2}
+    for ce in wide.counterexamples:
+        _check_reproduces(loop, network_from_weights([-K]), etc, lyapunov_P(P1_big), P1_big, ce)
+
+
+def test_falsifier_rejects_bad_scores(setup):
+    loop, K, ellipse = setup
+    P1 = ellipse(SMALL_X1)
+    with pytest.raises(SettingError, match="scores"):
+        falsify(loop, network_from_weights([-K]), Periodic(1), lyapunov_P(P1), P1,
+                key=jax.random.key(0), scores=["nope"], steps=10)
+    assert SCORES[0] == "x1_range"
+
+
+def _certificate(P1, scheme="etc", **settings):
+    base = {"n": 2, "eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "vartheta_min": 1,
+            "vartheta_max": 2, "delta_rho": 0.5, "s_max": 5, "saturation": "none"}
+    base.update(settings)
+    return Certificate(scheme=scheme, profile="sound", status="verified",
+                       variables={"P": lyapunov_P(P1), "Xi1": np.eye(2), "Xi2": np.eye(2)},
+                       settings=base)
+
+
+def test_validate_certificate_json(setup):
+    loop, K, ellipse = setup
+    cert = Certificate.from_json_dict(_certificate(ellipse(SMALL_X1)).to_json_dict())
+    rep = validate.validate_certificate(
+        cert, loop, network_from_weights([-K]), key=jax.random.key(0), samples=100,
+        steps=STEPS, grid=9, falsify_starts=16, falsify_iterations=5,
+        falsify_steps=FALSIFY_STEPS)
+    doc = json.loads(json.dumps(rep.to_json_dict(), allow_nan=False))
+    for k in ("samples", "steps", "converged_fraction", "diverged", "premise_violations",
+              "alpha_negative", "empirical_roa", "falsifier", "timings", "survived"):
+        assert k in doc
+    for k in ("x1_range", "preactivation", "input_limit"):
+        assert {"count", "fraction", "worst"} <= set(doc["premise_violations"][k])
+    assert {"area", "certified_to_empirical"} <= set(doc["empirical_roa"])
+    assert {"best_violation", "counterexamples"} <= set(doc["falsifier"])
+    assert doc["samples"] == 100 and doc["varthetas"] == [1, 2] and doc["runs"] == 200
+    assert doc["diverged"] == 0 and doc["premise_violations"]["x1_range"]["count"] == 0
+    assert rep.survived == (doc["failures"] == [])
+    assert rep.grid_mask.shape == (9, 9) and rep.trajectories.x.shape[1] == STEPS + 1
+
+
+def test_validate_certificate_builds_triggers(setup):
+    loop, _, ellipse = setup
+    P1 = ellipse(SMALL_X1)
+    scheme, trig, vts = validate.trigger_from_certificate(_certificate(P1), loop)
+    assert scheme == "etc" and isinstance(trig, DynamicEventTrigger)
+    assert float(trig.alpha0) == 0.0 and list(vts) == [1, 2]
+    scheme, trig, vts = validate.trigger_from_certificate(_certificate(P1, "self_triggered"), loop)
+    assert scheme == "stc" and isinstance(trig, SelfTrigger) and trig.s_max == 5 and vts is None
+    scheme, trig, _ = validate.trigger_from_certificate(_certificate(P1, "periodic"), loop)
+    assert isinstance(trig, Periodic) and int(trig.vartheta) == 1
+
+
+@pytest.mark.parametrize("where,name", [("settings", "delta_rho"), ("settings", "vartheta_max"),
+                                        ("settings", "mu"), ("variables", "Xi1"),
+                                        ("variables", "P")])
+def test_validate_certificate_missing_field(setup, where, name):
+    loop, K, ellipse = setup
+    cert = _certificate(ellipse(SMALL_X1))
+    fields = {"settings": dict(cert.settings), "variables": dict(cert.variables)}
+    del fields[where][name]
+    cert = dataclasses.replace(cert, **fields)
+    with pytest.raises(CertificateFormatError, match=name):
+        validate.validate_certificate(cert, loop, network_from_weights([-K]),
+                                      key=jax.random.key(0), samples=4, steps=5, grid=0,
+                                      falsify=False)
+
+
+def test_validate_certificate_rejects_unknown_scheme(setup):
+    loop, K, ellipse = setup
+    cert = dataclasses.replace(_certificate(ellipse(SMALL_X1)), scheme="nope",
+                               settings={"delta_rho": 0.5})
+    with pytest.raises(CertificateFormatError, match="scheme"):
+        validate.validate_certificate(cert, loop, network_from_weights([-K]),
+                                      key=jax.random.key(0), samples=4, steps=5, grid=0,
+                                      falsify=False)
