@@ -2,6 +2,8 @@
 
 ``jaxverify simulate`` runs the paper's pendulum loop under periodic, event-triggered or
 self-triggered sampling, prints the transmission counts, and writes JSON and a figure.
+``jaxverify certify`` solves the certificate SDP (one point, a grid, or a search over
+delta_rho), prints a table and writes the certificates as JSON and the ellipses as a figure.
 Bad input gets one line naming the flag and what was expected, and exit code 2.
 """
 
@@ -224,6 +226,77 @@ def _print_runs(runs) -> None:
               f"({xf})  {rec['converged']}")
 
 
+# ---- jaxverify certify ----------------------------------------------------------------------
+
+GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2")
+DEFAULT_EPS = {"etc": (0.003, 0.002), "stc": (0.8, 0.6), "periodic": (None, None)}
+
+
+def _add_certify(sub) -> None:
+    p = sub.add_parser(
+        "certify",
+        help="compute an LMI certificate (ellipsoidal RoA) for periodic / event- / self-triggered",
+        description="Solve the certificate SDP for the pendulum loop (Theorem 1 for etc, Theorem 2 "
+                    "for stc, Yin et al. 2022 for periodic) and report the certified ellipsoid.",
+    )
+    p.add_argument("--scheme", choices=("periodic", "etc", "stc"), default="etc",
+                   help="periodic: sampling at every step (baseline); etc: Theorem 1; stc: Theorem 2")
+    p.add_argument("--profile", choices=("sound", "paper"), default="sound",
+                   help="sound (DESIGN.md conventions) or the paper's choices (sound=False)")
+    p.add_argument("--delta-rho", type=float, default=0.35,
+                   help="first-layer pre-activation box |p1| <= delta_rho")
+    p.add_argument("--delta-sigma", type=float, default=None,
+                   help="upper sector bound (sound: >= the activation's, default computed; "
+                        "paper: used as given, default 1)")
+    p.add_argument("--vartheta-min", type=int, default=1, help="smallest sampling interval (etc)")
+    p.add_argument("--vartheta-max", type=int, default=5, help="largest sampling interval (etc)")
+    p.add_argument("--eps1", type=float, default=None,
+                   help="epsilon_1 (default 0.003 for etc, 0.8 for stc)")
+    p.add_argument("--eps2", type=float, default=None,
+                   help="epsilon_2 (default 0.002 for etc, 0.6 for stc)")
+    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3) (etc)")
+    p.add_argument("--g", type=float, default=500.0, help="g of (asl) (etc)")
+    p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (stc)")
+    p.add_argument("--objective", choices=("trace", "logdet"), default="trace",
+                   help="min trace(P1), or max volume by majorization-minimization")
+    p.add_argument("--with-sector", action="store_true",
+                   help="stack the pointwise sector IQC on the off-by-one IQC of the plant")
+    p.add_argument("--weights", default=None,
+                   help="directory of W1.csv.. or .npz (default: shared/data/pendulum_tanh_32x32 "
+                        "or $JAXVERIFY_WEIGHTS)")
+    p.add_argument("--umax", type=float, default=0.7,
+                   help="input saturation |u| <= umax (0 or negative: none)")
+    p.add_argument("--saturation", choices=("model", "ignore"), default="model",
+                   help="sound profile: model the saturation as one more sector-bounded layer, or "
+                        "ignore it (recorded as unsound)")
+    p.add_argument("--solver", default="CLARABEL", help="cvxpy solver name")
+    p.add_argument("--fallback", default="SCS", help="solver tried if the first fails ('none')")
+    p.add_argument("--solver-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
+                        "chordal_decomposition_enable=false")
+    p.add_argument("--eps-margin", type=float, default=None,
+                   help="margin imposed on strict LMIs in the solve (default 1e-6); the float64 "
+                        "check still only needs 1e-9")
+    p.add_argument("--nonstrict-margin", type=float, default=None,
+                   help="margin imposed on nonstrict LMIs in the solve (default 1e-7)")
+    p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,..",
+                   help=f"sweep a setting (repeatable; the product is run): {', '.join(GRID_NAMES)}")
+    p.add_argument("--search-delta-rho", default=None, metavar="LO,HI",
+                   help="search delta_rho in [LO, HI] for the largest certified ellipsoid")
+    p.add_argument("--search-tol", type=float, default=0.01, help="bracket width of the search")
+    p.add_argument("--json", default=None,
+                   help="single run: the certificate as JSON; --grid / --search: JSON lines, one "
+                        "per finished point (written as each finishes)")
+    p.add_argument("--plot", default=None, help="ellipses and region lines (.png)")
+    p.set_defaults(handler=run_certify)
+
+
+def run_certify(args) -> int:
+    """Handler of ``jaxverify certify`` (in :mod:`jaxverify._cli_certify`)."""
+    from jaxverify._cli_certify import run
+
+    return run(args)
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxverify",
@@ -231,6 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     _add_simulate(sub)
+    _add_certify(sub)
     return parser
 
 

@@ -20,6 +20,15 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
 def plot_simulation(runs: list[dict], path, Ts: float | None = None) -> Path:
     """States x1, x2, xi over time and the inter-transmission intervals (as the paper's Figs. 4-5).
 
@@ -58,9 +67,96 @@ def plot_simulation(runs: list[dict], path, Ts: float | None = None) -> Path:
         axes[i].grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)" if Ts else "step k")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
+
+
+def _ellipse_points(P1: np.ndarray, num: int = 400) -> np.ndarray:
+    """Points of ``x^T P1 x = 1`` (2-D), shape ``(num, 2)``."""
+    vals, vecs = np.linalg.eigh(0.5 * (P1 + P1.T))
+    t = np.linspace(0.0, 2.0 * np.pi, num)
+    return (vecs @ (np.vstack([np.cos(t), np.sin(t)]) / np.sqrt(vals)[:, None])).T
+
+
+def _region_lines(ax, W1: np.ndarray, p_bar: np.ndarray, xlim, ylim, **style) -> None:
+    """``|W1_j x| = p_bar_j`` for each row j, clipped to the axes box."""
+    xs = np.linspace(*xlim, 2)
+    ys = np.linspace(*ylim, 2)
+    for (w1, w2), p in zip(W1, p_bar):
+        for s in (p, -p):
+            if abs(w2) >= abs(w1):
+                ax.plot(xs, (s - w1 * xs) / w2, **style)
+            else:
+                ax.plot((s - w2 * ys) / w1, ys, **style)
+            style.pop("label", None)
+
+
+def plot_roa(certificates, path, W1, phi: float | None = None, labels=None,
+             p_bar=None, margin: float = 1.3) -> Path:
+    """Certified ellipses ``x^T P1 x = 1`` with the region lines, as the paper's Figs. 6-7.
+
+    Args:
+        certificates: :class:`~jaxverify.certificates._result.Certificate` objects (or their
+            JSON dicts); those without an ellipsoid are skipped. 2-D states only.
+        path: the image file to write.
+        W1: first-layer weights ``(a_1, 2)``; the dashed lines are ``|W1_j x| = p_bar_j``.
+        phi: if given, the lines ``|x1| = phi`` where the plant IQC holds (dotted).
+        labels: one legend label per certificate (default: scheme, profile, delta_rho).
+        p_bar: region bounds (scalar or ``(a_1,)``); default each certificate's
+            ``settings["delta_rho"]`` (one set of lines per distinct value).
+        margin: axes extent as a multiple of the largest ellipse's extent.
+    """
+    plt = _pyplot()
+    from jaxverify.certificates._result import Certificate
+
+    certs = [Certificate.from_json_dict(c) if isinstance(c, dict) else c for c in certificates]
+    W1 = np.asarray(W1, dtype=np.float64)
+    if W1.ndim != 2 or W1.shape[1] != 2:
+        from jaxverify.errors import ShapeError
+
+        raise ShapeError(f"expected W1 of shape (a1, 2) for a 2-D plot, got {W1.shape}")
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    extent = np.zeros(2)
+    drawn = []
+    for i, cert in enumerate(certs):
+        if cert.ellipsoid is None:
+            continue
+        pts = _ellipse_points(cert.ellipsoid.P1)
+        extent = np.maximum(extent, np.abs(pts).max(axis=0))
+        s = cert.settings
+        label = labels[i] if labels is not None else (
+            f"{cert.scheme}, {cert.profile}, $\\delta_\\rho$={s.get('delta_rho', '?')}"
+            + (f", $\\vartheta_u$={s['vartheta_max']}" if "vartheta_max" in s else ""))
+        color = colors[len(drawn) % len(colors)]
+        ax.plot(pts[:, 0], pts[:, 1], color=color, lw=1.6, label=label)
+        drawn.append((cert, color))
+    if not drawn:
+        extent = np.array([phi or 1.0, 5.0])
+    if phi is not None:
+        extent[0] = max(extent[0], 1.05 * phi / margin)
+    xlim = (-margin * extent[0], margin * extent[0])
+    ylim = (-margin * extent[1], margin * extent[1])
+    if p_bar is not None:
+        bars = [(np.broadcast_to(np.asarray(p_bar, np.float64), (W1.shape[0],)), "0.4")]
+    else:
+        seen = {}
+        for cert, color in drawn:
+            value = cert.settings.get("delta_rho")
+            if value is not None and value not in seen:
+                seen[value] = color
+        bars = [(np.full(W1.shape[0], v), c) for v, c in seen.items()]
+    for k, (bar, color) in enumerate(bars):
+        _region_lines(ax, W1, bar, xlim, ylim, color=color, lw=0.6, ls="--", alpha=0.6,
+                      label=f"$|W_{{1,j}} x| = {bar[0]:g}$")
+    if phi is not None:
+        for s in (phi, -phi):
+            ax.axvline(s, color="k", lw=1.0, ls=":", label=f"$|x_1| = {phi:g}$" if s > 0 else None)
+    ax.plot(0, 0, "ks", ms=4)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_xlabel("$x_1$ (rad)")
+    ax.set_ylabel("$x_2$ (rad/s)")
+    ax.set_title("certified inner approximations of the RoA", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right")
+    return _save(plt, fig, path)

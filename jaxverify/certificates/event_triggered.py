@@ -17,23 +17,42 @@ Differences from the paper (see :func:`theorem1_blocks` and the tests):
   ``2n x nbar`` this only type-checks as ``N_i T_i^{-1} N_i^T``, ``N_i`` of size ``nbar x 2n``,
   which is also what the Schur complement of (ma1) gives. Both profiles use that.
 * the second rows of ``R_9``, ``R_10`` need the factor 2 (``- 2 L_6``, ``- 2 L_7``) for (82),
-  (83) to hold; ``profile="paper"`` keeps the printed ``- L_6``, ``- L_7``.
+  (83) to hold; ``profile="paper"`` keeps the printed ``- L_6``, ``- L_7``. Consequence (test
+  ``test_negative_control_zero_lower_sector_is_not_certified``): with the printed R_9, R_10,
+  (ma1) is feasible for the open-loop unstable pendulum (every lower sector rho = 0, so u = 0 is
+  admissible), at any vartheta; with the corrected ones it is not.
+
+The certificate (:func:`certify_event_triggered`, assembled by :func:`build_event_triggered`
+with :mod:`jaxverify.certificates._assemble`) adds the local-validity LMIs, including the
+intersample range LMIs that close the gap between the proof (V bounded at sampling instants
+only) and the IQC (needs ``|x1| <= phi`` at every step).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxverify._pytree import is_concrete
+from jaxverify.certificates import _assemble as asm
+from jaxverify.certificates._sdp import LMI
 from jaxverify.certificates._theorem1_blocks import (
-    PROFILES, ZETA_BLOCKS, Theorem1Structure, check_profile, iqc_multiplier, m_dnn, q_matrix,
+    PROFILES,
+    ZETA_BLOCKS,
+    Theorem1Structure,
+    check_profile,
+    iqc_multiplier,
+    m_dnn,
+    q_matrix,
     theorem1_blocks,
 )
+from jaxverify.certificates.roa import solve_problem
 from jaxverify.errors import SettingError, ShapeError
 
 __all__ = [
-    "LMI_SENSE", "PROFILES", "ZETA_BLOCKS", "Theorem1Structure", "decision_shapes", "iqc_multiplier",
+    "LMI_SENSE", "PROFILES", "ZETA_BLOCKS", "Theorem1Structure", "build_event_triggered",
+    "certify_event_triggered", "decision_shapes", "iqc_multiplier",
     "lmi_sense", "m_dnn", "q_matrix", "range_lmi", "region_lmis", "theorem1_blocks",
     "theorem1_lmis", "theorem1_lmis_over_range", "theorem1_parts", "time_triggered_lmi",
 ]
@@ -242,3 +261,120 @@ def time_triggered_lmi(d, struct, loop, net_weights, rho, sigma) -> dict:
     P = v["P"]
     F = eta_next.T @ P @ eta_next - E_eta.T @ P @ E_eta + r.T @ M_lam @ r + G3.T @ M_dnn @ G3
     return {"time_triggered": F}
+
+
+# ---- the certificate: assemble Theorem 1's SDP and solve it --------------------------------
+
+
+def _ma1_lmi(struct, loop, weights, rho, sigma, eps1, eps2, vartheta, profile, i):
+    key = f"ma1_i{i}"
+
+    def fn(v):
+        return theorem1_lmis(v, struct, loop, weights, rho, sigma, eps1, eps2, vartheta,
+                             profile=profile)[key]
+
+    return fn
+
+
+def build_event_triggered(
+    loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
+    mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
+    sectors=None, weights_path=None,
+):
+    """Assembles Theorem 1's SDP as a :class:`~jaxverify.certificates._assemble.Problem`.
+
+    Constraints: (ma1) for ``i = 1, 2`` (strict ``< 0``) at ``vartheta_min`` and ``vartheta_max``
+    (sound; (ma1) is affine in vartheta, so both ends give the whole range, DESIGN item 3) or
+    at ``vartheta_max`` only (paper); ``region_j`` with ``p_bar_j = delta_rho``; ``range`` (and,
+    sound profile, ``range[step=i]`` for the held steps between sampling instants, see
+    :mod:`jaxverify.certificates._assemble`). Arguments: see :func:`certify_event_triggered`.
+    """
+    options = asm.default_options(options)
+    dr, ds = asm.check_common(delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
+                              objective=objective, saturation=saturation, options=options)
+    vt_l = asm.check_vartheta("vartheta_min", vartheta_min)
+    vt_u = asm.check_vartheta("vartheta_max", vartheta_max)
+    if vt_l > vt_u:
+        raise SettingError(f"expected vartheta_min <= vartheta_max, got {vt_l} > {vt_u}")
+    e1 = asm.check_real("eps1", eps1, lo=0.0, hi=1.0)
+    e2 = asm.check_real("eps2", eps2, lo=0.0, hi=1.0)
+    mu_ = asm.check_real("mu", mu, lo=0.0)
+    g_ = asm.check_real("g", g, lo=0.0, strict_lo=True)
+    if 1.0 - mu_ - 1.0 / g_ < 0:
+        raise SettingError(f"expected 1 - mu - 1/g >= 0 (Theorem 1), got mu = {mu_:g}, g = {g_:g}"
+                           f" (1 - mu - 1/g = {1.0 - mu_ - 1.0 / g_:.3g})")
+    su = asm.setup(loop, net, delta_rho=dr, delta_sigma=ds, profile=profile,
+                   saturation=saturation, sectors=sectors)
+    struct, model, weights, rho, sigma = su.struct, su.model, su.weights, su.rho, su.sigma
+    reasons = list(su.reasons)
+    varthetas = (vt_l, vt_u) if profile == "sound" else (vt_u,)
+    varthetas = tuple(dict.fromkeys(varthetas))
+    if profile == "paper":
+        if vt_l < vt_u:
+            reasons.append(f"paper profile: (ma1) imposed at vartheta_max = {vt_u} only, not over "
+                           f"[{vt_l}, {vt_u}] (DESIGN item 3)")
+        reasons.append("paper profile: R_9, R_10 as printed (the summation inequalities (82), "
+                       "(83) need the factor 2)")
+    lmis = [LMI(f"ma1_i{i}[vartheta={vt:g}]",
+                _ma1_lmi(struct, loop, weights, rho, sigma, e1, e2, vt, profile, i), True, "<=0")
+            for vt in varthetas for i in (1, 2)]
+    steps = vt_u if profile == "sound" else 1
+    valid, valid_reasons, valid_info = asm.validity_lmis(struct, loop, model, steps=steps)
+    if profile == "paper" and vt_u > 1:
+        reasons.append(asm.GAP_INTERSAMPLE)
+    reasons.extend(valid_reasons)
+    settings = asm.base_settings(loop, net, model, scheme="event_triggered", profile=profile,
+                                 delta_rho=dr, delta_sigma=ds, objective=objective,
+                                 options=options, weights_path=weights_path, iqc_info=su.iqc_info)
+    settings.update(vartheta_min=vt_l, vartheta_max=vt_u, varthetas_imposed=list(varthetas),
+                    eps1=e1, eps2=e2, mu=mu_, g=g_, saturation_mode=saturation,
+                    r9_r10="corrected" if profile == "sound" else "printed", **valid_info)
+    return asm.Problem("event_triggered", profile, asm.variable_spec(struct, "event_triggered"),
+                       tuple(lmis + valid), int(loop.n), settings, tuple(reasons))
+
+
+def certify_event_triggered(
+    loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
+    mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
+    sectors=None, weights_path=None,
+):
+    """Theorem 1: an ellipsoidal inner approximation of the RoA and the trigger matrices Xi_1, Xi_2.
+
+    Solves (ma1) with the objective (roa1) (``"trace"``: min trace P_1; ``"logdet"``:
+    majorization-minimization, :mod:`jaxverify.certificates.roa`), in float64.
+
+    Args:
+        loop: the augmented loop (aug); for the sound profile use ``pendulum(profile="sound")``
+            (off-by-one filter with the slope bound), for the paper's ``pendulum(profile="paper")``.
+            The filter's validity is checked and recorded either way.
+        net: bias-free network; ``net.u_max`` is the applied input saturation.
+        delta_rho: first-layer pre-activation box ``p_1 in [-delta_rho, delta_rho]`` (Section 5).
+        delta_sigma: upper sector; sound: None (computed) or at least the computed bound;
+            paper: used as given for every neuron (default 1).
+        vartheta_min, vartheta_max: integer sampling-interval range ``1 <= min <= max``.
+        eps1, eps2: (as2) parameters in [0, 1]; mu, g: (as3)/(asl), ``1 - mu - 1/g >= 0``.
+        profile: ``"sound"`` (DESIGN.md conventions 1-7) or ``"paper"`` (the paper's choices,
+            each listed in ``unsound_reasons``).
+        objective: ``"trace"`` or ``"logdet"``.
+        options: :class:`~jaxverify.certificates._sdp.SolverOptions` (default
+            :data:`~jaxverify.certificates._assemble.DEFAULT_OPTIONS`).
+        saturation: ``"model"`` (sound profile: ``sat`` as one more sector-bounded layer) or
+            ``"ignore"`` (listed as a reason).
+        sectors: ``(rho, sigma)`` overriding the computed sectors (e.g. negative controls).
+        weights_path: recorded in ``settings["weights"]``.
+
+    Returns:
+        A :class:`~jaxverify.certificates._result.Certificate`; infeasibility and solver failures
+        are statuses. ``sound`` is True only if nothing in ``unsound_reasons`` applies.
+
+    Raises:
+        SettingError, UnsoundSettingError, SolverError, ShapeError: on bad settings.
+    """
+    options = asm.default_options(options)
+    with jax.enable_x64(True):
+        problem = build_event_triggered(
+            loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, vartheta_min=vartheta_min,
+            vartheta_max=vartheta_max, eps1=eps1, eps2=eps2, mu=mu, g=g, profile=profile,
+            objective=objective, options=options, saturation=saturation, sectors=sectors,
+            weights_path=weights_path)
+        return solve_problem(problem, objective, options)

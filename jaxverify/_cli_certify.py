@@ -1,0 +1,249 @@
+"""``jaxverify certify``: the certificate SDP from the command line (see :mod:`jaxverify.cli`).
+
+Single run: prints one table row and the reasons why the result is not sound, writes the
+certificate JSON. ``--grid NAME=V1,V2`` (repeatable): the product of the values, one progress
+line and one JSON line per point as it finishes (a crash keeps what finished); a setting error
+at one point is recorded for that point and the exit code is 2. ``--search-delta-rho LO,HI``:
+:func:`~jaxverify.certificates.roa.largest_certified_roa`, one JSON line per evaluation and a
+final ``{"kind": "search", ...}`` line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from jaxverify.cli import (
+    DEFAULT_EPS,
+    EXIT_USAGE,
+    GRID_NAMES,
+    CLIError,
+    _load_network,
+    parse_floats,
+)
+from jaxverify.errors import JaxVerifyError
+
+
+def _parse_grid(items: list[str]) -> list[tuple[str, list[float]]]:
+    out = []
+    for item in items:
+        name, sep, values = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in GRID_NAMES:
+            raise CLIError("--grid", f"expected NAME=V1,V2 with NAME in {', '.join(GRID_NAMES)}, "
+                                     f"got {item!r}")
+        if any(name == n for n, _ in out):
+            raise CLIError("--grid", f"expected each name once, got {name!r} twice")
+        out.append((name, parse_floats(values, "--grid")))
+    return out
+
+
+def _parse_solver_opts(items: list[str]) -> dict:
+    """``["tol_feas=1e-8", "presolve_enable=false"]`` -> ``{"tol_feas": 1e-8, ...}``."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise CLIError("--solver-opt", f"expected KEY=VALUE, got {item!r}")
+        low = text.strip().lower()
+        if low in ("true", "false"):
+            value = low == "true"
+        else:
+            try:
+                value = int(text) if low.lstrip("-").isdigit() else float(text)
+            except ValueError:
+                value = text.strip()
+        out[key.strip()] = value
+    return out
+
+
+def _certify_function(args):
+    """``settings -> Certificate`` for the chosen scheme (settings: a dict of overrides)."""
+    import inspect
+
+    from jaxverify.certificates.event_triggered import certify_event_triggered
+    from jaxverify.certificates.time_triggered import certify_time_triggered
+
+    if args.scheme == "periodic":
+        fn = certify_time_triggered
+    elif args.scheme == "etc":
+        fn = certify_event_triggered
+    else:
+        try:
+            from jaxverify.certificates.self_triggered import certify_self_triggered
+        except ImportError:
+            raise CLIError("--scheme", "stc needs jaxverify.certificates.self_triggered."
+                                       "certify_self_triggered, which is not available in this "
+                                       "installation") from None
+        fn = certify_self_triggered
+    accepted = set(inspect.signature(fn).parameters)
+    return fn, accepted
+
+
+def run(args) -> int:
+    """``jaxverify certify``: one point, a grid, or a search over delta_rho."""
+    import jax
+
+    from jaxverify.certificates._sdp import SolverOptions
+    from jaxverify.certificates.roa import certificate_summary
+    from jaxverify.systems import pendulum
+
+    if args.s_max < 1:
+        raise CLIError("--s-max", f"expected an integer >= 1, got {args.s_max}")
+    grid = _parse_grid(args.grid)
+    search = parse_floats(args.search_delta_rho, "--search-delta-rho") \
+        if args.search_delta_rho else None
+    if search is not None and (len(search) != 2 or not 0 < search[0] < search[1]):
+        raise CLIError("--search-delta-rho", f"expected LO,HI with 0 < LO < HI, got "
+                                             f"{args.search_delta_rho!r}")
+    if search is not None and grid:
+        raise CLIError("--search-delta-rho", "expected either --grid or --search-delta-rho, "
+                                             "not both")
+    fn, accepted = _certify_function(args)
+    eps1 = args.eps1 if args.eps1 is not None else DEFAULT_EPS[args.scheme][0]
+    eps2 = args.eps2 if args.eps2 is not None else DEFAULT_EPS[args.scheme][1]
+    fallback = None if args.fallback.lower() == "none" else args.fallback
+    from jaxverify.certificates._assemble import DEFAULT_OPTIONS
+
+    margins = {"eps": DEFAULT_OPTIONS.eps, "nonstrict_eps": DEFAULT_OPTIONS.nonstrict_eps}
+    margins.update({k: v for k, v in (("eps", args.eps_margin),
+                                      ("nonstrict_eps", args.nonstrict_margin)) if v is not None})
+    solver_kwargs = dict(DEFAULT_OPTIONS.solver_kwargs) if args.solver.upper() == "CLARABEL" else {}
+    solver_kwargs.update(_parse_solver_opts(args.solver_opt))
+    try:
+        options = SolverOptions(solver=args.solver, fallback=fallback,
+                                solver_kwargs=solver_kwargs, **margins)
+    except JaxVerifyError as exc:
+        raise CLIError("--solver", str(exc)) from None
+    u_max = args.umax if args.umax > 0 else None
+    base = {"delta_rho": args.delta_rho, "delta_sigma": args.delta_sigma,
+            "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
+            "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
+            "profile": args.profile, "objective": args.objective, "options": options,
+            "saturation": args.saturation}
+    with jax.enable_x64(True):
+        net, weights_path = _load_network(args.weights, u_max)
+        loop = pendulum(profile=args.profile, with_sector=args.with_sector)
+        base["weights_path"] = weights_path
+
+        def certify(overrides):
+            kwargs = {k: v for k, v in {**base, **overrides}.items() if k in accepted}
+            for name in ("vartheta_min", "vartheta_max"):
+                if name in kwargs and float(kwargs[name]).is_integer():
+                    kwargs[name] = int(kwargs[name])
+            return fn(loop, net, **kwargs)
+
+        if grid or search is not None:
+            return _run_many(args, certify, grid, search, net)
+        cert = certify({})
+    rows = [("", certificate_summary(cert))]
+    _print_table(rows)
+    if cert.message:
+        print(f"message: {cert.message}")
+    for reason in cert.unsound_reasons:
+        print(f"unsound: {reason}")
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(cert.to_json_dict(), indent=1))
+        print(f"wrote {out}")
+    _maybe_plot(args, [cert], net, loop)
+    return 0
+
+
+def _run_many(args, certify, grid, search, net) -> int:
+    import itertools
+
+    from jaxverify.certificates.roa import certificate_summary, largest_certified_roa
+    from jaxverify.systems import pendulum
+
+    sink = None
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sink = path.open("w")
+    rows, certs, errors = [], [], 0
+
+    def run_point(overrides, index, total):
+        nonlocal errors
+        label = ", ".join(f"{k}={v:g}" for k, v in overrides.items())
+        print(f"[{index}/{total}] {label} ...", flush=True)
+        record = {"kind": "point", "point": overrides}
+        try:
+            cert = certify(overrides)
+        except JaxVerifyError as exc:
+            errors += 1
+            rows.append((label, {"status": f"error: {exc}"}))
+            record["error"] = str(exc)
+            cert = None
+        else:
+            summary = certificate_summary(cert)
+            rows.append((label, summary))
+            certs.append(cert)
+            record["certificate"] = cert.to_json_dict()
+            print(f"[{index}/{total}] {label}: {summary['status']}", flush=True)
+        if sink is not None:
+            sink.write(json.dumps(record) + "\n")
+            sink.flush()
+        return cert
+
+    try:
+        if grid:
+            names = [n for n, _ in grid]
+            points = list(itertools.product(*[v for _, v in grid]))
+            for i, values in enumerate(points, start=1):
+                run_point(dict(zip(names, values)), i, len(points))
+        else:
+            counter = itertools.count(1)
+            result = largest_certified_roa(
+                lambda r: run_point({"delta_rho": r}, next(counter), "?"), search[0], search[1],
+                tol=args.search_tol)
+            best = result.best
+            summary = {"kind": "search", "lo": search[0], "hi": search[1],
+                       "tol_achieved": result.tol_achieved, "feasible_max": result.feasible_max,
+                       "best_delta_rho": None if best is None else best.settings["delta_rho"],
+                       "best_area": None if best is None else best.ellipsoid.volume,
+                       "evaluations": len(result.trace)}
+            if sink is not None:
+                sink.write(json.dumps(summary) + "\n")
+            print(f"search: best delta_rho = {summary['best_delta_rho']}, area = "
+                  f"{summary['best_area']}, tolerance achieved {result.tol_achieved:.3g}")
+            certs = [best] if best is not None else []
+    finally:
+        if sink is not None:
+            sink.close()
+    _print_table(rows)
+    if sink is not None:
+        print(f"wrote {args.json}")
+    loop = pendulum(profile=args.profile, with_sector=args.with_sector)
+    _maybe_plot(args, certs, net, loop)
+    return EXIT_USAGE if errors else 0
+
+
+def _fmt(value, spec):
+    return "-" if value is None else format(value, spec)
+
+
+def _print_table(rows) -> None:
+    print(f"{'point':<34} {'status':<18} {'verified':>8} {'sound':>6} {'trace P1':>10} {'area':>9} "
+          f"{'build s':>8} {'solve s':>8} {'check s':>8}")
+    for label, s in rows:
+        if "verified" not in s:
+            print(f"{label or '-':<34} {s['status']}")
+            continue
+        print(f"{label or '-':<34} {s['status']:<18} {s['verified']!s:>8} {s['sound']!s:>6} "
+              f"{_fmt(s['trace_P1'], '10.4g')} {_fmt(s['area'], '9.4g')} "
+              f"{_fmt(s['build_s'], '8.2f')} {_fmt(s['solve_s'], '8.2f')} {_fmt(s['check_s'], '8.2f')}")
+
+
+def _maybe_plot(args, certs, net, loop) -> None:
+    if not args.plot:
+        return
+    from jaxverify.plots import plot_roa
+
+    path = plot_roa([c for c in certs if c is not None], args.plot, np.asarray(net.weights[0]),
+                    phi=loop.plant.nu_bound)
+    print(f"wrote {path}")
+

@@ -1,0 +1,170 @@
+"""Local validity of the certificates: region, range and intersample LMIs, and the IQC check.
+
+Local validity (the premises of the sector and IQC arguments, DESIGN item 4):
+
+* ``region_j``: ``|W_{1,j} x| <= p_bar_j`` on the ellipsoid ``eta^T P eta <= 1`` (ma1, second
+  LMI), so that the IBP box ``p_1 in [-p_bar, p_bar]`` and the local sectors hold at every state
+  that is inside the ellipsoid when it is sent to the network.
+* ``range``: ``|nu| <= nu_bound`` (``|x1| <= phi`` for the pendulum), where the plant IQC holds.
+* ``range[step=i]``, ``i = 1 .. vartheta_u - 1`` (event-triggered, sound profile): the proof of
+  Theorem 1 (looped functions, Lemma 2) bounds ``V(eta)`` at the sampling instants
+  ``theta_j`` only, while the off-by-one IQC needs ``|nu(k)| <= nu_bound`` at *every* step it
+  sums over. Between two sampling instants the input is held, so
+  ``nu(theta_j + i) = C A^i x(theta_j) + sum_s C A^(i-1-s) (B u + F omega(theta_j + s))`` with
+  ``|u| <= u_bound`` (IBP of the output over the region, and the saturation) and
+  ``|omega| <= omega_bound`` (the nonlinearity on ``|nu| <= nu_bound``, by induction over
+  ``s < i``). Requiring ``|C A^i x| <= nu_bound - r_i`` on the ellipsoid, with ``r_i`` the sum of
+  those bounds, keeps ``|nu| <= nu_bound`` at every intermediate step. When no ``omega_bound``
+  is known for the plant's nonlinearity, the gap is listed in ``unsound_reasons`` instead.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxverify.certificates._sdp import LMI
+from jaxverify.errors import SettingError
+from jaxverify.systems import pendulum_sector, pendulum_slope, x_minus_sin_x
+
+IQC_TOL = 1e-12
+"""Relative slack when comparing a filter's l_s, m_s with the nonlinearity's true bounds."""
+GAP_INTERSAMPLE = "state constraint |x1|<=phi only proven at sampling instants"
+"""The reason listed when the intersample range LMIs are not imposed."""
+
+
+def omega_bound(plant: Any) -> float | None:
+    """``max |theta(nu)|`` over ``|nu| <= nu_bound`` when known (``x - sin x``: odd, monotone)."""
+    if plant.theta is x_minus_sin_x and plant.nu_bound is not None:
+        phi = float(plant.nu_bound)
+        return phi - math.sin(phi)
+    return None
+
+
+def intersample_bounds(plant: Any, steps: int, u_bound: Any,
+                       w_bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows ``C A^i`` and bounds ``nu_bound - r_i`` for ``i = 0 .. steps-1`` (module docstring).
+
+    Returns:
+        ``rows`` of shape ``(steps, v, n)`` and ``bounds`` of shape ``(steps, v)``.
+    """
+    A, B, F, C, D = (np.asarray(getattr(plant, k), np.float64)
+                     for k in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma"))
+    u_b = np.broadcast_to(np.asarray(u_bound, np.float64), (B.shape[1],))
+    w_b = np.full(F.shape[1], float(w_bound))
+    powers = [np.eye(A.shape[0])]
+    for _ in range(1, steps):
+        powers.append(A @ powers[-1])
+    rows, bounds = [], []
+    for i in range(steps):
+        r = np.abs(D) @ u_b
+        for s in range(i):
+            CA = C @ powers[i - 1 - s]
+            r = r + np.abs(CA @ B) @ u_b + np.abs(CA @ F) @ w_b
+        rows.append(C @ powers[i])
+        bounds.append(float(plant.nu_bound) - r)
+    return np.asarray(rows), np.asarray(bounds)
+
+
+def _pick(fn, key):
+    return lambda v: fn(v)[key]
+
+
+def validity_lmis(struct: Any, loop: Any, model: Any, *,
+                  steps: int) -> tuple[list[LMI], tuple[str, ...], dict]:
+    """``region_j``, ``range`` and (``steps > 1``) ``range[step=i]``, all ``>= 0`` nonstrict.
+
+    Args:
+        steps: how many steps after a sampling instant must keep ``|nu| <= nu_bound``
+            (``vartheta_u``; 1: at the sampling instants only, as the paper's code).
+
+    Returns:
+        The LMIs, the reasons (the intersample gap when it cannot be closed), and info.
+    """
+    from jaxverify.certificates.event_triggered import (  # (import cycle)
+        range_lmi,
+        region_lmis,
+    )
+
+    W1 = jnp.asarray(model.W1)
+    p_bar = jnp.asarray(model.p_bar)
+    region = lambda v: region_lmis(v, struct, W1, p_bar)
+    lmis = [LMI(f"region_{j + 1}", _pick(region, f"region_{j + 1}"), False, ">=0")
+            for j in range(struct.widths[0])]
+    plant = loop.plant
+    if plant.nu_bound is None:
+        reason = ("plant.nu_bound is None: the plant IQC is assumed to hold globally "
+                  "(not checked)")
+        return lmis, (reason,), {"intersample_steps": 0}
+    w_b = omega_bound(plant)
+    reasons: tuple[str, ...] = ()
+    if steps > 1 and w_b is None:
+        reasons, steps = (GAP_INTERSAMPLE + " (no bound on |omega| known for plant.theta)",), 1
+    rows, bounds = intersample_bounds(plant, steps, model.u_bound, w_b or 0.0)
+    if np.any(bounds <= 0):
+        i = int(np.argwhere(bounds <= 0)[0, 0])
+        raise SettingError(
+            f"expected vartheta_max <= {i}: after {i} held steps the input and the plant "
+            f"nonlinearity alone may move nu by {float(plant.nu_bound) - bounds[i].min():.3g} "
+            f">= nu_bound = {plant.nu_bound:g}")
+    for i in range(steps):
+        C_i, b_i = jnp.asarray(rows[i]), jnp.asarray(bounds[i])
+        fn = lambda v, C_i=C_i, b_i=b_i: range_lmi(v, struct, C_i, b_i)
+        for key in fn_keys(rows[i].shape[0]):
+            name = key if i == 0 else f"{key}[step={i}]"
+            lmis.append(LMI(name, _pick(fn, key), False, ">=0"))
+    info = {"intersample_steps": steps, "omega_bound": w_b, "range_bounds": bounds.tolist()}
+    return lmis, reasons, info
+
+
+def fn_keys(v: int) -> list[str]:
+    """Names :func:`~jaxverify.certificates.event_triggered.range_lmi` gives its LMIs."""
+    return ["range"] if v == 1 else [f"range_{i + 1}" for i in range(v)]
+
+
+def iqc_check(loop: Any) -> tuple[dict, tuple[str, ...]]:
+    """The IQC blocks' parameters and whether they are valid for the plant's nonlinearity.
+
+    For ``x - sin x`` on ``|x| <= phi``: an off-by-one block needs ``[m_s, l_s]`` to contain
+    the slope range ``[0, 1 - cos phi]``; a sector block needs its sector to contain
+    ``[0, (phi - sin phi)/phi]`` (DESIGN item 2).
+    """
+    iqc, plant = loop.iqc, loop.plant
+    D, M = np.asarray(iqc.D_Phi, np.float64), np.asarray(iqc.M_Theta, np.float64)
+    names = iqc.names or ("iqc",) * len(iqc.blocks or (iqc.kappa,))
+    known = plant.theta is x_minus_sin_x and plant.nu_bound is not None
+    phi = float(plant.nu_bound) if plant.nu_bound is not None else None
+    slope = pendulum_slope(phi) if known else None
+    sector = pendulum_sector(phi) if known else None
+    blocks, reasons, row = [], [], 0
+    for name, size in zip(names, iqc.blocks or (iqc.kappa,)):
+        entry: dict[str, Any] = {"name": name, "rows": size}
+        if name == "off_by_one" and size == 2 and D.shape[1] == 1:
+            l_s, m_s = float(D[row, 0]), float(-D[row + 1, 0])
+            entry.update(l_s=l_s, m_s=m_s)
+            if known:
+                entry["filter"] = ("slope" if math.isclose(l_s, slope[1], rel_tol=1e-9) else
+                                   "sector" if math.isclose(l_s, sector[1], rel_tol=1e-9) else
+                                   "custom")
+                if l_s < slope[1] * (1 - IQC_TOL) or m_s > slope[0] + IQC_TOL:
+                    reasons.append(
+                        f"off-by-one IQC filter with [m_s, l_s] = [{m_s:g}, {l_s:g}], which does "
+                        f"not contain the slope range [{slope[0]:g}, {slope[1]:g}] of x - sin x "
+                        f"on |x| <= {phi:g} (Lemma 8 needs the slope; DESIGN item 2)")
+        elif name == "sector" and size == 2:
+            s, p = float(M[row, row + 1]), float(-M[row, row] / 2)  # lower + upper, lower*upper
+            disc = math.sqrt(max(s * s - 4 * p, 0.0))
+            lower, upper = (s - disc) / 2, (s + disc) / 2
+            entry.update(lower=lower, upper=upper)
+            if known and (lower > sector[0] + IQC_TOL or upper < sector[1] * (1 - IQC_TOL)):
+                reasons.append(f"sector IQC [{lower:g}, {upper:g}] does not contain the sector "
+                               f"[{sector[0]:g}, {sector[1]:g}] of x - sin x on |x| <= {phi:g}")
+        blocks.append(entry)
+        row += size
+    if not known:
+        reasons.append("IQC validity for this plant's nonlinearity is not checked (only "
+                       "x - sin x with a nu_bound is)")
+    return {"iqc": blocks}, tuple(reasons)
