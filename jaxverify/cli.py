@@ -305,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_simulate(sub)
     _add_certify(sub)
+    from jaxverify import _cli_validate
+
+    _cli_validate.add_parser(sub)
     return parser
 
 

@@ -1,0 +1,90 @@
+"""``jaxverify validate``: test a certificate's claim by simulation (see :mod:`jaxverify.cli`).
+
+Rebuilds the loop and the network from the certificate's settings, runs
+:func:`jaxverify.validate.validate_certificate` (Monte-Carlo in the ellipsoid, empirical RoA on
+a grid, and with ``--falsify`` the gradient falsifier), prints what failed and writes JSON.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from jaxverify.cli import CLIError, _load_network
+from jaxverify.errors import JaxVerifyError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "validate", help="test a certificate by Monte-Carlo simulation and a falsifier",
+        description="Sample the certified ellipsoid, simulate the certified scheme, report "
+                    "divergence and premise violations, the empirical RoA, and counterexamples.")
+    p.add_argument("--certificate", required=True, help="certificate JSON from jaxverify certify")
+    p.add_argument("--samples", type=int, default=1_000_000, help="initial states sampled")
+    p.add_argument("--steps", type=int, default=2000, help="steps per rollout")
+    p.add_argument("--boundary-fraction", type=float, default=0.2,
+                   help="fraction of the samples on the ellipsoid's boundary")
+    p.add_argument("--grid", type=int, default=201, help="grid points per axis (0: no RoA grid)")
+    p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    p.add_argument("--chunk-size", type=int, default=20_000, help="initial states per batch")
+    p.add_argument("--weights", default=None, help="network weights (default: from the certificate)")
+    p.add_argument("--json", default=None, help="write the report here")
+    p.set_defaults(handler=run)
+
+
+def _loop_from_settings(settings: dict):
+    from jaxverify.systems import pendulum
+
+    iqcs = settings.get("iqc") or []
+    paper_filter = any(b.get("filter") == "sector" and b.get("name") == "off_by_one" for b in iqcs)
+    with_sector = any(b.get("name") == "sector" for b in iqcs)
+    phi = settings.get("phi") or 0.73
+    return pendulum(phi=phi, profile="paper" if paper_filter else "sound", with_sector=with_sector)
+
+
+def run(args) -> int:
+    import jax
+
+    from jaxverify.certificates import Certificate
+    from jaxverify.validate import validate_certificate
+
+    for flag, value, lo in (("--samples", args.samples, 1), ("--steps", args.steps, 1),
+                            ("--chunk-size", args.chunk_size, 1), ("--grid", args.grid, 0)):
+        if value < lo:
+            raise CLIError(flag, f"expected an integer >= {lo}, got {value}")
+    if not 0.0 <= args.boundary_fraction <= 1.0:
+        raise CLIError("--boundary-fraction", f"expected a value in [0, 1], got {args.boundary_fraction}")
+    try:
+        doc = json.loads(Path(args.certificate).read_text())
+    except (OSError, ValueError) as exc:
+        raise CLIError("--certificate", f"cannot read {args.certificate} as JSON: {exc}") from None
+    with jax.enable_x64(True):
+        try:
+            cert = Certificate.from_json_dict(doc)
+        except JaxVerifyError as exc:
+            raise CLIError("--certificate", str(exc)) from None
+        net, _ = _load_network(args.weights or cert.settings.get("weights"), cert.settings.get("u_max"))
+        loop = _loop_from_settings(cert.settings)
+        report = validate_certificate(
+            cert, loop, net, key=jax.random.key(args.seed), samples=args.samples, steps=args.steps,
+            boundary_fraction=args.boundary_fraction, grid=args.grid, falsify=args.falsify,
+            chunk_size=args.chunk_size, progress=True)
+    out = report.to_json_dict()
+    print(f"certificate: {cert.scheme}, profile {cert.profile}, status {cert.status.value}, "
+          f"sound {cert.sound}")
+    print(f"samples {out['samples']} x steps {out['steps']}: converged fraction "
+          f"{out['converged_fraction']:.6f}, diverged {out['diverged']}")
+    for name, item in out["premise_violations"].items():
+        print(f"  premise {name}: {item['count']} ({item['fraction']})")
+    print(f"  alpha < 0: {out['alpha_negative']}")
+    if out.get("empirical_roa"):
+        print(f"empirical RoA area {out['empirical_roa']['area']:.4g}, certified/empirical "
+              f"{out['empirical_roa']['certified_to_empirical']:.4g}")
+    print("survived" if report.survived else "FAILED: " + "; ".join(report.failures))
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2))
+        print(f"wrote {path}")
+    return 0

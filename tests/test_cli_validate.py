@@ -1,0 +1,56 @@
+"""`jaxverify validate` end to end on a hand-built certificate of a small stable loop."""
+
+import json
+
+import numpy as np
+import scipy.linalg as sla
+
+from jaxverify.certificates import Certificate
+from jaxverify.cli import EXIT_USAGE, main
+from jaxverify.network import network_from_weights, save_weights
+from jaxverify.systems import pendulum
+
+
+def _lqr(A, B, iters=20000):
+    P, Q, R = np.eye(2), np.diag([100.0, 10.0]), np.eye(1)
+    for _ in range(iters):
+        K = np.linalg.solve(B.T @ P @ B + R, B.T @ P @ A)
+        P = Q + A.T @ P @ (A - B @ K)
+    return K
+
+
+def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
+    loop = pendulum()
+    A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
+    K = _lqr(A, B)
+    P_lyap = sla.solve_discrete_lyapunov((A - B @ K).T, np.eye(2))
+    P1 = P_lyap * np.linalg.inv(P_lyap)[0, 0] / 0.1**2  # ellipse with |x1| <= 0.1
+    P = np.zeros((3, 3))
+    P[:2, :2], P[2, 2] = P1, 1e-6
+    weights = tmp_path / "net"
+    save_weights(network_from_weights([-K]), weights)
+    settings = {"n": 2, "eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "vartheta_min": 1,
+                "vartheta_max": 2, "delta_rho": 50.0, "saturation": "none", "phi": 0.73,
+                "weights": str(weights), "u_max": None,
+                "iqc": [{"name": "off_by_one", "filter": "slope"}]}
+    cert = Certificate(scheme="etc", profile="sound", status="verified",
+                       variables={"P": P, "Xi1": np.eye(2), "Xi2": np.eye(2)}, settings=settings)
+    cert_path, out_path = tmp_path / "cert.json", tmp_path / "report.json"
+    cert_path.write_text(json.dumps(cert.to_json_dict()))
+    code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
+                 "--grid", "9", "--chunk-size", "100", "--json", str(out_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    report = json.loads(out_path.read_text())
+    assert report["samples"] == 200 and report["diverged"] == 0
+    assert report["premise_violations"]["x1_range"]["count"] == 0
+    assert "survived" in out or "FAILED" in out
+
+
+def test_validate_cli_bad_certificate(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"scheme": "etc"}))
+    assert main(["validate", "--certificate", str(bad)]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "--certificate" in err and len(err.strip().splitlines()) == 1
+    assert main(["validate", "--certificate", str(tmp_path / "absent.json")]) == EXIT_USAGE
