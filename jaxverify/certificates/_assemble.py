@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import cvxpy as cp
@@ -33,8 +33,6 @@ from jaxverify.certificates._sdp import (
 from jaxverify.certificates._theorem1_blocks import PROFILES, Theorem1Structure
 from jaxverify.certificates._validity import (  # noqa: F401  (re-exported)
     GAP_INTERSAMPLE,
-    IQC_TOL,
-    fn_keys,
     intersample_bounds,
     iqc_check,
     omega_bound,
@@ -44,8 +42,6 @@ from jaxverify.errors import SettingError, ShapeError, SolverError, UnsoundSetti
 
 OBJECTIVES = ("trace", "logdet")
 SATURATION_MODES = ("model", "ignore")
-
-
 CLARABEL_TOLERANCES = (("tol_feas", 1e-8), ("tol_gap_abs", 1e-8), ("tol_gap_rel", 1e-8))
 """Clarabel's own default tolerances (tighter ones cost iterations and end "inaccurate")."""
 DEFAULT_OPTIONS = SolverOptions(eps=1e-5, nonstrict_eps=1e-6, solver_kwargs=CLARABEL_TOLERANCES)
@@ -315,8 +311,3 @@ def check_sizes(loop: Any, net: Any) -> None:
     if net.n != loop.n or net.m != loop.plant.m:
         raise ShapeError(f"expected a network R^{loop.n} -> R^{loop.plant.m}, got "
                          f"R^{net.n} -> R^{net.m}")
-
-
-def sequence_str(values: Sequence[Any]) -> str:
-    """``"1, 5"`` for messages."""
-    return ", ".join(f"{v:g}" for v in values)
