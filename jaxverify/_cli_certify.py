@@ -223,7 +223,8 @@ def _run_many(args, certify, grid, search, net) -> int:
 
 
 def _fmt(value, spec):
-    return "-" if value is None else format(value, spec)
+    width = spec.split(".")[0]
+    return format("-", f">{width}") if value is None else format(value, spec)
 
 
 def _print_table(rows) -> None:
