@@ -10,14 +10,16 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def run_quick(script: str, result_name: str) -> dict:
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script), "--quick"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads((ROOT / "benchmarks" / "results" / result_name).read_text())
+
+
 @pytest.mark.slow
 def test_rollout_throughput_quick(paper_weights_dir):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "rollout_throughput.py"), "--quick"],
-        capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    result = json.loads((ROOT / "benchmarks" / "results" / "rollout_throughput_float32_quick.json").read_text())
+    result = run_quick("rollout_throughput.py", "rollout_throughput_float32_quick.json")
     assert result["jax"]["trajectory_steps_per_s"] > result["numpy"]["trajectory_steps_per_s"]
     assert result["summary_mode"]["trajectories"] == 20_000
     assert 0 < result["summary_mode"]["transmissions_mean"] <= 800
@@ -25,11 +27,6 @@ def test_rollout_throughput_quick(paper_weights_dir):
 
 @pytest.mark.slow
 def test_validate_throughput_quick(paper_weights_dir):
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "validate_throughput.py"), "--quick"],
-        capture_output=True, text=True, timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr
-    result = json.loads((ROOT / "benchmarks" / "results" / "validate_throughput_float32_quick.json").read_text())
+    result = run_quick("validate_throughput.py", "validate_throughput_float32_quick.json")
     assert result["samples"] == 10_000 and result["steps"] == 200
     assert result["trajectory_steps_per_s"] > 0 and result["diverged"] >= 0
