@@ -105,16 +105,18 @@ def run(args) -> int:
     eps1 = args.eps1 if args.eps1 is not None else DEFAULT_EPS[args.scheme][0]
     eps2 = args.eps2 if args.eps2 is not None else DEFAULT_EPS[args.scheme][1]
     fallback = None if args.fallback.lower() == "none" else args.fallback
-    from jaxverify.certificates._assemble import DEFAULT_OPTIONS
+    from jaxverify.certificates._assemble import CLARABEL_TOLERANCES, DEFAULT_OPTIONS
 
     margins = {"eps": DEFAULT_OPTIONS.eps, "nonstrict_eps": DEFAULT_OPTIONS.nonstrict_eps}
     margins.update({k: v for k, v in (("eps", args.eps_margin),
                                       ("nonstrict_eps", args.nonstrict_margin)) if v is not None})
-    solver_kwargs = dict(DEFAULT_OPTIONS.solver_kwargs) if args.solver.upper() == "CLARABEL" else {}
+    clarabel = dict(CLARABEL_TOLERANCES)
+    solver_kwargs = clarabel if args.solver.upper() == "CLARABEL" else {}
     solver_kwargs.update(_parse_solver_opts(args.solver_opt))
+    fallback_kwargs = clarabel if fallback is not None and fallback.upper() == "CLARABEL" else {}
     try:
-        options = SolverOptions(solver=args.solver, fallback=fallback,
-                                solver_kwargs=solver_kwargs, **margins)
+        options = SolverOptions(solver=args.solver, fallback=fallback, solver_kwargs=solver_kwargs,
+                                fallback_kwargs=fallback_kwargs, **margins)
     except JaxVerifyError as exc:
         raise CLIError("--solver", str(exc)) from None
     u_max = args.umax if args.umax > 0 else None

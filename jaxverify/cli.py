@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -269,8 +270,10 @@ def _add_certify(sub) -> None:
     p.add_argument("--saturation", choices=("model", "ignore"), default="model",
                    help="sound profile: model the saturation as one more sector-bounded layer, or "
                         "ignore it (recorded as unsound)")
-    p.add_argument("--solver", default="CLARABEL", help="cvxpy solver name")
-    p.add_argument("--fallback", default="SCS", help="solver tried if the first fails ('none')")
+    p.add_argument("--solver", default="IPM",
+                   help="IPM (built in, default) or a cvxpy solver name (CLARABEL, SCS, ...)")
+    p.add_argument("--fallback", default="CLARABEL",
+                   help="solver tried if the first fails ('none' for none)")
     p.add_argument("--solver-opt", action="append", default=[], metavar="KEY=VALUE",
                    help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
                         "chordal_decomposition_enable=false")
@@ -311,9 +314,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+CACHE_ENV = "JAXVERIFY_CACHE_DIR"
+"""Where the CLI keeps JAX's persistent compilation cache ("off" disables it)."""
+
+
+def _enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache for the CLI process (not the library): the compiled
+    LMI linearisations then survive between runs (a certify run's build drops from about 6 s
+    to about 2.6 s on the paper's network)."""
+    where = os.environ.get(CACHE_ENV, str(Path.home() / ".cache" / "jaxverify" / "xla"))
+    if where.strip().lower() in ("", "off", "none", "0"):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _enable_compilation_cache()
     try:
         return args.handler(args)
     except CLIError as exc:

@@ -11,6 +11,22 @@ MISSING_WEIGHTS = (
 )
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _compilation_cache_in_tmp(tmp_path_factory):
+    """CLI runs in the tests keep JAX's compilation cache in a temporary directory, not $HOME."""
+    import os
+
+    from jaxverify.cli import CACHE_ENV
+
+    old = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(tmp_path_factory.mktemp("xla_cache"))
+    yield
+    if old is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = old
+
+
 @pytest.fixture
 def x64():
     with jax.enable_x64(True):

@@ -73,3 +73,24 @@ def test_missing_and_nan_weights(tmp_path, capsys):
     np.savetxt(bad / "W2.csv", np.ones((1, 4)), delimiter=",")
     code, _, err = run(capsys, "--weights", str(bad))
     assert code == EXIT_USAGE and "NaN" in err and "--weights" in err
+
+
+def test_compilation_cache_can_be_turned_off(monkeypatch):
+    import jax
+
+    from jaxverify import cli
+
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv(cli.CACHE_ENV, "off")
+    cli._enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == before
+
+
+def test_compilation_cache_goes_where_the_environment_says(monkeypatch, tmp_path):
+    import jax
+
+    from jaxverify import cli
+
+    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path))
+    cli._enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path)

@@ -17,12 +17,12 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-import cvxpy as cp
 import jax.numpy as jnp
 import numpy as np
 
 from jaxverify.bounds import Interval, network_sectors
 from jaxverify.certificates._sdp import (
+    available_solvers,
     LMI,
     SolverOptions,
     VariableSpec,
@@ -44,8 +44,10 @@ OBJECTIVES = ("trace", "logdet")
 SATURATION_MODES = ("model", "ignore")
 CLARABEL_TOLERANCES = (("tol_feas", 1e-8), ("tol_gap_abs", 1e-8), ("tol_gap_rel", 1e-8))
 """Clarabel's own default tolerances (tighter ones cost iterations and end "inaccurate")."""
-DEFAULT_OPTIONS = SolverOptions(eps=1e-5, nonstrict_eps=1e-6, solver_kwargs=CLARABEL_TOLERANCES)
-"""Solver options of the ``certify_*`` functions when none are given.
+DEFAULT_OPTIONS = SolverOptions(solver="IPM", fallback="CLARABEL", eps=1e-5, nonstrict_eps=1e-6,
+                                fallback_kwargs=CLARABEL_TOLERANCES)
+"""Solver options of the ``certify_*`` functions when none are given: the built-in IPM, with
+Clarabel when the IPM stops without a feasible point.
 
 The margins imposed in the solve (``eps`` on strict, ``nonstrict_eps`` on nonstrict LMIs) are
 larger than the solver's residuals, so that the returned point passes the float64 check, which
@@ -99,10 +101,10 @@ def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: s
     dr = check_real("delta_rho", delta_rho, lo=0.0, strict_lo=True)
     ds = None if delta_sigma is None else check_real("delta_sigma", delta_sigma, lo=0.0,
                                                      strict_lo=True)
-    installed = cp.installed_solvers()
+    available = available_solvers()
     for name in (options.solver, options.fallback):
-        if name is not None and name not in installed:
-            raise SolverError(f"expected solver in {installed}, got {name!r}")
+        if name is not None and name not in available:
+            raise SolverError(f"expected solver in {available}, got {name!r}")
     return dr, ds
 
 

@@ -30,6 +30,7 @@ Tolerances (fields of :class:`SolverOptions`):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import types
 from collections.abc import Callable, Mapping, Sequence
@@ -53,7 +54,7 @@ DEFAULT_SOLVER_KWARGS: Mapping[str, Mapping[str, Any]] = types.MappingProxyType(
                                         "tol_gap_rel": 1e-10}),
 })
 """Per-solver keyword defaults, overridden by ``SolverOptions.solver_kwargs``."""
-_ITER_KWARG = {"CLARABEL": "max_iter", "OSQP": "max_iter"}  # others: "max_iters"
+_ITER_KWARG = {"CLARABEL": "max_iter", "OSQP": "max_iter", "IPM": "max_iter"}  # others: "max_iters"
 _KINDS = ("symmetric", "full", "diagonal", "nonneg_vector", "vector", "scalar", "nonneg_scalar")
 _BOUNDS = (None, "nonstrict", "strict")
 _EPS64 = float(np.finfo(np.float64).eps)
@@ -227,19 +228,27 @@ class VariableSpec:
 
 @dataclasses.dataclass(frozen=True)
 class LMI:
-    """The inequality ``sym fn(vars) <= 0`` (or ``>= 0``), ``fn`` affine in the variables.
+    """The inequality ``sym F(vars) <= 0`` (or ``>= 0``), ``F`` affine in the variables.
+
+    ``F(vars) = fn(vars)``, or ``fn(vars, args)`` when ``args`` is given. The second form is the
+    fast one: ``fn`` must then be hashable (a module-level function or a frozen dataclass with
+    ``__call__``) and ``args`` a pytree of arrays and numbers; :func:`compile_problem` compiles
+    its linearisation once per ``(fn, variables)`` and reuses it for every ``args`` of the same
+    shapes (the LMIs of a grid of certificates).
 
     Attributes:
         name: Constraint name, e.g. ``"ma1_vartheta_u"``.
-        fn: JAX function ``dict name -> array`` to ``(k, k)``; its symmetric part counts.
+        fn: JAX function to a ``(k, k)`` matrix; its symmetric part counts.
         strict: If True, ``<= -eps I`` (``>= eps I``) in the solve, with margin in the check.
         sense: ``"<=0"`` (negative semidefinite) or ``">=0"`` (positive semidefinite).
+        args: None, or the second argument of ``fn``.
     """
 
     name: str
-    fn: Callable[[Vars], jax.Array]
+    fn: Callable[..., jax.Array]
     strict: bool
     sense: str = "<=0"
+    args: Any = None
 
     def __post_init__(self) -> None:
         if self.sense not in ("<=0", ">=0"):
@@ -247,6 +256,10 @@ class LMI:
                                f"got {self.sense!r}")
         if not callable(self.fn):
             raise SettingError(f"expected a callable fn for LMI {self.name!r}")
+
+    def value(self, variables: Vars) -> jax.Array:
+        """``F(variables)``."""
+        return self.fn(variables) if self.args is None else self.fn(variables, self.args)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -285,14 +298,64 @@ def _linearise(f: Callable[[jax.Array], jax.Array], m: int,
     probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
     for p in (probe, -probe):
         got = np.asarray(f(jnp.asarray(p)), dtype=np.float64).reshape(-1)
-        scale = 1.0 + np.max(np.abs(f0)) + np.max(np.abs(jac2) @ np.abs(p))
-        err = float(np.max(np.abs(got - f0.reshape(-1) - jac2 @ p)))
-        if not err <= AFFINE_RTOL * scale:
-            raise SettingError(
-                f"{what} is not affine in the decision variables: at a random point it differs "
-                f"from its linearisation at 0 by {err:.3g} (relative {err / scale:.3g}, "
-                f"expected <= {AFFINE_RTOL:g})")
+        _check_affine(what, got, f0.reshape(-1), jac2, p)
     return f0, jac
+
+
+@functools.lru_cache(maxsize=256)
+def _jitted_linearisation(fn: Callable[..., jax.Array], spec: VariableSpec):
+    """``args -> (F(0), dF/dd, F(probe), F(-probe))`` for ``F = fn(unpack(d), args)``, jitted.
+
+    One ``jacfwd`` per variable: a variable's tangent then flows only through the terms it
+    enters (jacfwd in the flat ``d`` would push all ``m`` tangents through every term).
+    """
+    def linearisation(args, probe):
+        zero = spec.unpack(jnp.zeros(spec.size))
+        f0 = jnp.asarray(fn(zero, args))
+        jacs = []
+        for var in spec.variables:
+            def of_var(seg, var=var):
+                return jnp.asarray(fn({**zero, var.name: var.unpack(seg)}, args))
+            jacs.append(jax.jacfwd(of_var)(jnp.zeros(var.size)).reshape(*f0.shape, var.size))
+        return (f0, jnp.concatenate(jacs, axis=-1), jnp.asarray(fn(spec.unpack(probe), args)),
+                jnp.asarray(fn(spec.unpack(-probe), args)))
+    return jax.jit(linearisation)
+
+
+@functools.lru_cache(maxsize=256)
+def _jitted(fn: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
+    """``jax.jit(fn)``, one per hashable LMI function (the check of :func:`check_point`)."""
+    return jax.jit(fn)
+
+
+def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_linearise` for an LMI with ``args``, through :func:`_jitted_linearisation`."""
+    m = spec.size
+    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
+    try:
+        lin = _jitted_linearisation(lmi.fn, spec)
+    except TypeError as exc:  # fn not hashable
+        raise SettingError(f"expected a hashable fn for LMI {lmi.name!r} with args: {exc}") \
+            from None
+    f0, jac, f_pos, f_neg = (np.asarray(a, dtype=np.float64) for a in lin(lmi.args, probe))
+    what = f"LMI {lmi.name!r}"
+    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
+        raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
+    jac2 = jac.reshape(-1, m)
+    for p, got in ((probe, f_pos), (-probe, f_neg)):
+        _check_affine(what, got.reshape(-1), f0.reshape(-1), jac2, p)
+    return f0, jac
+
+
+def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2: np.ndarray,
+                  p: np.ndarray) -> None:
+    scale = 1.0 + np.max(np.abs(f0)) + np.max(np.abs(jac2) @ np.abs(p))
+    err = float(np.max(np.abs(got - f0 - jac2 @ p)))
+    if not err <= AFFINE_RTOL * scale:
+        raise SettingError(
+            f"{what} is not affine in the decision variables: at a random point it differs "
+            f"from its linearisation at 0 by {err:.3g} (relative {err / scale:.3g}, "
+            f"expected <= {AFFINE_RTOL:g})")
 
 
 def _out_shape(f: Callable[[jax.Array], jax.Array], m: int) -> tuple[int, ...]:
@@ -316,12 +379,16 @@ def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
     compiled = []
     with jax.enable_x64(True):
         for lmi in lmis:
-            fn = lambda d, lmi=lmi: jnp.asarray(lmi.fn(spec.unpack(d)))  # noqa: E731
-            shape = _out_shape(fn, m)
+            fn = lambda d, lmi=lmi: jnp.asarray(lmi.value(spec.unpack(d)))  # noqa: E731
+            shape = _out_shape(fn, m) if lmi.args is None else None
+            if shape is None:
+                f0, jac = _linearise_cached(lmi, spec)
+                shape = f0.shape
             if len(shape) != 2 or shape[0] != shape[1]:
                 raise ShapeError(f"expected LMI {lmi.name!r} to return a square matrix, "
                                  f"got shape {shape}")
-            f0, jac = _linearise(fn, m, f"LMI {lmi.name!r}")
+            if lmi.args is None:
+                f0, jac = _linearise(fn, m, f"LMI {lmi.name!r}")
             k = shape[0]
             jac = 0.5 * (jac + jac.transpose(1, 0, 2))
             a = sp.csc_matrix(jac.transpose(1, 0, 2).reshape(k * k, m))  # row i + k j: order F
@@ -349,7 +416,8 @@ class SolverOptions:
     """Solver choice and tolerances (their meaning: see the module docstring).
 
     Attributes:
-        solver: cvxpy solver name (upper-cased).
+        solver: ``"IPM"`` (built in, :mod:`jaxverify.certificates._ipm`) or a cvxpy solver
+            name (upper-cased).
         fallback: Solver tried only if ``solver`` raises a solver failure; None for none.
         eps: Margin on strict constraints in the solve.
         nonstrict_eps: Margin on nonstrict constraints in the solve.
@@ -361,8 +429,8 @@ class SolverOptions:
         fallback_kwargs: ``(key, value)`` pairs for ``fallback``.
     """
 
-    solver: str = "CLARABEL"
-    fallback: str | None = "SCS"
+    solver: str = "IPM"
+    fallback: str | None = "CLARABEL"
     eps: float = 1e-6
     nonstrict_eps: float = 1e-7
     check_margin: float = 1e-9
@@ -448,7 +516,8 @@ def check_point(spec: VariableSpec, lmis: Sequence[LMI], d: Any,
     with jax.enable_x64(True):
         values = spec.unpack(jnp.asarray(np.asarray(d, dtype=np.float64)))
         for lmi in lmis:
-            eig, roundoff = _spectrum(np.asarray(lmi.fn(values), dtype=np.float64))
+            value = lmi.value(values) if lmi.args is None else _jitted(lmi.fn)(values, lmi.args)
+            eig, roundoff = _spectrum(np.asarray(value, dtype=np.float64))
             signed = margins[lmi.name] = float(eig[-1] if lmi.sense == "<=0" else -eig[0])
             ok = (signed + roundoff <= -options.check_margin if lmi.strict
                   else signed <= options.nonstrict_tol)
@@ -476,10 +545,51 @@ _HINT_CHECK = ("the returned point violates a constraint: tighten the solver tol
                "eps / nonstrict_eps, or try another solver")
 
 
+BUILTIN_SOLVERS = ("IPM",)
+"""Solvers of jaxverify itself (:mod:`jaxverify.certificates._ipm`), besides cvxpy's."""
+
+
+def available_solvers() -> list[str]:
+    """Solver names accepted by :class:`SolverOptions`: ``IPM`` and cvxpy's installed ones."""
+    return [*BUILTIN_SOLVERS, *cp.installed_solvers()]
+
+
+def _run_ipm(compiled: CompiledProblem, options: SolverOptions):
+    """``(cvxpy-style status, point or None, solver info)`` from the built-in IPM."""
+    from jaxverify.certificates import _ipm
+
+    kw = dict(options.kwargs_for("IPM"))
+    kw.pop("verbose", None)
+    try:
+        ipm_options = _ipm.IPMOptions(**kw)
+    except TypeError as exc:
+        raise SettingError(f"unknown IPM option in {sorted(kw)}: {exc}") from None
+    res = _ipm.solve_lmi(*_ipm.from_compiled(compiled, options.eps, options.nonstrict_eps),
+                         options=ipm_options)
+    info = {"iterations": res.iterations, "solve_time": res.solve_s, "ipm_status": res.status,
+            "relative_gap": res.gap, "complementarity": res.complementarity,
+            "residuals": list(res.residuals)}
+    status = {"optimal": cp.OPTIMAL, "feasible": cp.OPTIMAL_INACCURATE,
+              "infeasible": cp.INFEASIBLE}.get(res.status)
+    if status is None:
+        raise cp.error.SolverError(f"IPM stopped ({res.status}) after {res.iterations} "
+                                   f"iterations without a feasible point")
+    return status, (None if status == cp.INFEASIBLE else res.y), info
+
+
+def _run_cvxpy(compiled: CompiledProblem, name: str, options: SolverOptions):
+    problem, d = build_cvxpy(compiled, options)
+    problem.solve(solver=name, **options.kwargs_for(name))
+    stats = problem.solver_stats
+    info = {"iterations": getattr(stats, "num_iters", None),
+            "solve_time": getattr(stats, "solve_time", None)}
+    return problem.status, d.value, info
+
+
 def solve(spec: VariableSpec, lmis: Sequence[LMI],
           objective: Callable[[Vars], jax.Array] | None = None,
           options: SolverOptions = SolverOptions()) -> SolveResult:
-    """Compiles, solves with cvxpy (fallback on a solver failure), checks the point.
+    """Compiles, solves (fallback on a solver failure), checks the point in float64.
 
     Args:
         spec: Decision variables.
@@ -492,37 +602,34 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
         A :class:`SolveResult`; infeasibility and solver failures are statuses.
 
     Raises:
-        SolverError: If ``options.solver`` or ``options.fallback`` is not installed.
+        SolverError: If ``options.solver`` or ``options.fallback`` is not available.
         SettingError, ShapeError: On malformed constraints (see :func:`compile_problem`).
     """
-    installed = cp.installed_solvers()
+    available = available_solvers()
     for name in (options.solver, options.fallback):
-        if name is not None and name not in installed:
-            raise SolverError(f"expected a solver in {installed}, got {name!r}")
+        if name is not None and name not in available:
+            raise SolverError(f"expected a solver in {available}, got {name!r}")
     t0 = time.perf_counter()
-    problem, d = build_cvxpy(compile_problem(spec, lmis, objective), options)
+    compiled = compile_problem(spec, lmis, objective)
     t1 = time.perf_counter()
-    errors, used = [], None
+    errors, used, cvx, point, info = [], None, None, None, {}
     for name in (n for n in (options.solver, options.fallback) if n is not None):
         try:
-            problem.solve(solver=name, **options.kwargs_for(name))
+            cvx, point, info = (_run_ipm(compiled, options) if name == "IPM"
+                                else _run_cvxpy(compiled, name, options))
             used = name
             break
         except cp.error.SolverError as exc:
             errors.append(f"{name}: {str(exc).strip() or type(exc).__name__}")
     t2 = time.perf_counter()
     timings = {"build_s": t1 - t0, "solve_s": t2 - t1, "check_s": 0.0}
-    stats = problem.solver_stats if used is not None else None
-    info = {"name": used or options.solver, "status": problem.status if used else "solver_error",
-            "iterations": getattr(stats, "num_iters", None),
-            "solve_time": getattr(stats, "solve_time", None)}
+    info = {"name": used or options.solver, "status": cvx if used else "solver_error", **info}
     if errors:
         info["errors"] = "; ".join(errors)
 
     def no_point(status: Status, message: str, hint: str) -> SolveResult:
         return SolveResult(status, None, {}, {}, {}, None, info, timings, message, hint)
 
-    cvx = problem.status
     if used is None:
         return no_point(Status.SOLVER_ERROR, "solver failed: " + info["errors"], _HINT_ERROR)
     if cvx in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE, "infeasible_or_unbounded"):
@@ -530,9 +637,9 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
                         "relax the settings (larger margins, smaller region)")
     if cvx in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE):
         return no_point(Status.SOLVER_ERROR, f"{used} reports {cvx}", "bound the objective")
-    if d.value is None:
+    if point is None:
         return no_point(Status.SOLVER_INACCURATE, f"{used} returned no point ({cvx})", _HINT_ERROR)
-    x = np.asarray(d.value, dtype=np.float64)
+    x = np.asarray(point, dtype=np.float64)
     check = check_point(spec, lmis, x, options)
     with jax.enable_x64(True):
         values = spec.unpack(jnp.asarray(x))

@@ -20,6 +20,7 @@ Local validity (the premises of the sector and IQC arguments, DESIGN item 4):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -69,8 +70,20 @@ def intersample_bounds(plant: Any, steps: int, u_bound: Any,
     return np.asarray(rows), np.asarray(bounds)
 
 
-def _pick(fn, key):
-    return lambda v: fn(v)[key]
+@dataclasses.dataclass(frozen=True)
+class EllipsoidBound:
+    """``[[b^2, [c, 0_{1 x psi}]], [*, P]] >= 0``: ``|c x| <= b`` on ``eta^T P eta <= 1``, as
+    an LMI function of ``(v, (c, b))`` (``c`` of shape ``(1, n)``); ``region_j`` and ``range``
+    LMIs share it, hence one compiled linearisation (:class:`~jaxverify.certificates._sdp.LMI`)."""
+
+    psi: int
+
+    def __call__(self, v, args):
+        row, bound = args
+        row = jnp.hstack([row, jnp.zeros((1, self.psi), row.dtype)])
+        P = v["P"]
+        corner = jnp.reshape(bound ** 2, (1, 1)).astype(P.dtype)
+        return jnp.block([[corner, row], [row.T, P]])
 
 
 def validity_lmis(struct: Any, loop: Any, model: Any, *,
@@ -84,15 +97,14 @@ def validity_lmis(struct: Any, loop: Any, model: Any, *,
     Returns:
         The LMIs, the reasons (the intersample gap when it cannot be closed), and info.
     """
-    from jaxverify.certificates.event_triggered import (  # (import cycle)
-        range_lmi,
-        region_lmis,
-    )
+    from jaxverify.certificates.event_triggered import region_lmis  # (import cycle)
 
-    W1 = jnp.asarray(model.W1)
-    p_bar = jnp.asarray(model.p_bar)
-    region = lambda v: region_lmis(v, struct, W1, p_bar)
-    lmis = [LMI(f"region_{j + 1}", _pick(region, f"region_{j + 1}"), False, ">=0")
+    W1 = np.asarray(model.W1, np.float64)
+    p_bar = np.broadcast_to(np.asarray(model.p_bar, np.float64), (W1.shape[0],))
+    if W1.shape != (struct.widths[0], struct.n) or not np.all(p_bar > 0):
+        region_lmis({"P": jnp.eye(struct.z)}, struct, W1, p_bar)  # raises the specific error
+    bound = EllipsoidBound(struct.psi)
+    lmis = [LMI(f"region_{j + 1}", bound, False, ">=0", (W1[j:j + 1], p_bar[j]))
             for j in range(struct.widths[0])]
     plant = loop.plant
     if plant.nu_bound is None:
@@ -111,11 +123,9 @@ def validity_lmis(struct: Any, loop: Any, model: Any, *,
             f"nonlinearity alone may move nu by {float(plant.nu_bound) - bounds[i].min():.3g} "
             f">= nu_bound = {plant.nu_bound:g}")
     for i in range(steps):
-        C_i, b_i = jnp.asarray(rows[i]), jnp.asarray(bounds[i])
-        fn = lambda v, C_i=C_i, b_i=b_i: range_lmi(v, struct, C_i, b_i)
-        for key in fn_keys(rows[i].shape[0]):
+        for r, key in enumerate(fn_keys(rows[i].shape[0])):
             name = key if i == 0 else f"{key}[step={i}]"
-            lmis.append(LMI(name, _pick(fn, key), False, ">=0"))
+            lmis.append(LMI(name, bound, False, ">=0", (rows[i][r:r + 1], bounds[i][r])))
     info = {"intersample_steps": steps, "omega_bound": w_b, "range_bounds": bounds.tolist()}
     return lmis, reasons, info
 

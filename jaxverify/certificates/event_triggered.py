@@ -30,6 +30,8 @@ only) and the IQC (needs ``|x1| <= phi`` at every step).
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -37,6 +39,7 @@ import numpy as np
 from jaxverify._pytree import is_concrete
 from jaxverify.certificates import _assemble as asm
 from jaxverify.certificates._sdp import LMI
+from jaxverify.certificates._validity import EllipsoidBound
 from jaxverify.certificates._theorem1_blocks import (
     PROFILES,
     ZETA_BLOCKS,
@@ -199,13 +202,8 @@ def _bound_vector(value, size: int, name: str):
 
 def _ellipsoid_lmis(P, rows, bounds, psi: int, names) -> dict:
     """``[[b_j^2, [row_j, 0_{1 x psi}]], [*, P]] >= 0``: ``|row_j x| <= b_j`` on ``eta^T P eta <= 1``."""
-    rows = jnp.hstack([rows, jnp.zeros((rows.shape[0], psi), rows.dtype)])
-    out = {}
-    for j, name in enumerate(names):
-        row = rows[j : j + 1]
-        corner = jnp.reshape(bounds[j] ** 2, (1, 1)).astype(P.dtype)
-        out[name] = jnp.block([[corner, row], [row.T, P]])
-    return out
+    bound = EllipsoidBound(psi)
+    return {name: bound({"P": P}, (rows[j:j + 1], bounds[j])) for j, name in enumerate(names)}
 
 
 def region_lmis(d, struct, W1, p_bar) -> dict:
@@ -266,14 +264,20 @@ def time_triggered_lmi(d, struct, loop, net_weights, rho, sigma) -> dict:
 # ---- the certificate: assemble Theorem 1's SDP and solve it --------------------------------
 
 
-def _ma1_lmi(struct, loop, weights, rho, sigma, eps1, eps2, vartheta, profile, i):
-    key = f"ma1_i{i}"
+@dataclasses.dataclass(frozen=True)
+class _Ma1:
+    """(ma1) for one ``i`` as an LMI function of ``(v, args)``: hashable, so that problems of
+    the same sizes share one compiled linearisation (:class:`~jaxverify.certificates._sdp.LMI`).
+    ``args = (loop, weights, rho, sigma, eps1, eps2, vartheta)``."""
 
-    def fn(v):
-        return theorem1_lmis(v, struct, loop, weights, rho, sigma, eps1, eps2, vartheta,
-                             profile=profile)[key]
+    struct: Theorem1Structure
+    profile: str
+    i: int
 
-    return fn
+    def __call__(self, v, args):
+        loop, weights, rho, sigma, eps1, eps2, vartheta = args
+        return theorem1_lmis(v, self.struct, loop, weights, rho, sigma, eps1, eps2, vartheta,
+                             profile=self.profile)[f"ma1_i{self.i}"]
 
 
 def build_event_triggered(
@@ -315,8 +319,8 @@ def build_event_triggered(
                            f"[{vt_l}, {vt_u}] (DESIGN item 3)")
         reasons.append("paper profile: R_9, R_10 as printed (the summation inequalities (82), "
                        "(83) need the factor 2)")
-    lmis = [LMI(f"ma1_i{i}[vartheta={vt:g}]",
-                _ma1_lmi(struct, loop, weights, rho, sigma, e1, e2, vt, profile, i), True, "<=0")
+    lmis = [LMI(f"ma1_i{i}[vartheta={vt:g}]", _Ma1(struct, profile, i), True, "<=0",
+                (loop, weights, jnp.asarray(rho), jnp.asarray(sigma), e1, e2, float(vt)))
             for vt in varthetas for i in (1, 2)]
     steps = vt_u if profile == "sound" else 1
     valid, valid_reasons, valid_info = asm.validity_lmis(struct, loop, model, steps=steps)

@@ -48,7 +48,7 @@ Xi-check_2 up: ``S < 0`` for every s, i.e. transmission at every step (through t
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -264,18 +264,20 @@ def range_lmi(d, struct: Theorem2Structure, C_Gamma, nu_bound) -> dict:
 # ---- the certificate: assemble Theorem 2's SDP and solve it --------------------------------
 
 
-@functools.partial(jax.jit, static_argnames=("struct", "profile", "key"))
-def _ma2_jit(v, loop, weights, rho, sigma, eps1, eps2, s, blocks, *, struct, profile, key):
-    return theorem2_lmis(v, struct, loop, weights, rho, sigma, eps1, eps2, s, profile,
-                         blocks=blocks)[key]
+@dataclasses.dataclass(frozen=True)
+class _Ma2:
+    """``ma2`` or ``ma2_fallback`` as a hashable LMI function of ``(v, args)``, ``args = (loop,
+    weights, rho, sigma, eps1, eps2, s, blocks)``: problems of the same sizes share one
+    compiled linearisation (:class:`~jaxverify.certificates._sdp.LMI`)."""
 
+    struct: Theorem2Structure
+    profile: str
+    key: str
 
-def _ma2_lmi(struct, loop, weights, rho, sigma, eps1, eps2, s, profile, key, blocks):
-    """One jitted function per LMI (one XLA compilation instead of hundreds of eager ones); the
-    numbers are arguments, so problems of the same sizes share the compiled code."""
-    args = (loop, weights, jnp.asarray(rho), jnp.asarray(sigma), float(eps1), float(eps2),
-            float(s), blocks)
-    return lambda v: _ma2_jit(v, *args, struct=struct, profile=profile, key=key)
+    def __call__(self, v, args):
+        loop, weights, rho, sigma, eps1, eps2, s, blocks = args
+        return theorem2_lmis(v, self.struct, loop, weights, rho, sigma, eps1, eps2, s,
+                             self.profile, blocks=blocks)[self.key]
 
 
 _PAPER_REASONS = (
@@ -319,9 +321,9 @@ def build_self_triggered(
     keys = ("ma2", "ma2_fallback") if profile == "sound" else ("ma2",)
     consts = {k: np.asarray(v, np.float64)  # decision-free: constants of the compiled LMIs
               for k, v in theorem2_blocks(struct, loop, weights, profile).items()}
-    lmis = [LMI(f"{key}[s={s_bar}]",
-                _ma2_lmi(struct, loop, weights, rho, sigma, e1, e2, s_bar, profile, key, consts),
-                True, "<=0") for key in keys]
+    args = (loop, weights, jnp.asarray(rho), jnp.asarray(sigma), e1, e2, float(s_bar), consts)
+    lmis = [LMI(f"{key}[s={s_bar}]", _Ma2(struct, profile, key), True, "<=0", args)
+            for key in keys]
     if xi_ratio is not None:
         c = asm.check_real("xi_ratio", xi_ratio, lo=0.0, strict_lo=True)
         lmis.append(LMI("xi_ratio", lambda v: v["Xi1"] - c * v["Xi2"], False, ">=0"))

@@ -9,15 +9,29 @@ is bounded at every step and the range LMI covers every step (no intersample gap
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
+import jax.numpy as jnp
 
 from jaxverify.certificates import _assemble as asm
 from jaxverify.certificates._result import Certificate
 from jaxverify.certificates._sdp import LMI, SolverOptions
-from jaxverify.certificates.event_triggered import time_triggered_lmi
+from jaxverify.certificates.event_triggered import Theorem1Structure, time_triggered_lmi
 from jaxverify.certificates.roa import solve_problem
 
 __all__ = ["build_time_triggered", "certify_time_triggered"]
+
+
+@dataclasses.dataclass(frozen=True)
+class _TimeTriggered:
+    """The baseline LMI as a hashable function of ``(v, (loop, weights, rho, sigma))``."""
+
+    struct: Theorem1Structure
+
+    def __call__(self, v, args):
+        loop, weights, rho, sigma = args
+        return time_triggered_lmi(v, self.struct, loop, weights, rho, sigma)["time_triggered"]
 
 
 def build_time_triggered(
@@ -32,9 +46,6 @@ def build_time_triggered(
                    saturation=saturation, sectors=sectors)
     struct = su.struct
 
-    def stability(v):
-        return time_triggered_lmi(v, struct, loop, su.weights, su.rho, su.sigma)["time_triggered"]
-
     valid, valid_reasons, valid_info = asm.validity_lmis(struct, loop, su.model, steps=1)
     reasons = su.reasons + valid_reasons
     settings = asm.base_settings(loop, net, su.model, scheme="time_triggered", profile=profile,
@@ -42,7 +53,8 @@ def build_time_triggered(
                                  options=options, weights_path=weights_path,
                                  iqc_info=su.iqc_info)
     settings.update(vartheta_min=1, vartheta_max=1, saturation_mode=saturation, **valid_info)
-    lmis = (LMI("time_triggered", stability, True, "<=0"), *valid)
+    lmis = (LMI("time_triggered", _TimeTriggered(struct), True, "<=0",
+                (loop, su.weights, jnp.asarray(su.rho), jnp.asarray(su.sigma))), *valid)
     return asm.Problem("time_triggered", profile, asm.variable_spec(struct, "time_triggered"),
                        lmis, int(loop.n), settings, tuple(reasons))
 

@@ -194,7 +194,7 @@ def test_lyapunov_stable_is_verified_with_margin(seed):
     assert result.variable_margins["P"] == pytest.approx(np.min(np.linalg.eigvalsh(p)))
     assert result.objective == pytest.approx(np.trace(p), rel=1e-12)
     assert set(result.timings) == {"build_s", "solve_s", "check_s"}
-    assert result.solver["name"] == "CLARABEL" and result.solver["iterations"] > 0
+    assert result.solver["name"] == "IPM" and result.solver["iterations"] > 0
 
 
 @pytest.mark.parametrize("seed", [0, 3])
@@ -217,6 +217,10 @@ def test_trace_objective_reaches_the_analytic_optimum():
     assert result.objective == pytest.approx(np.trace(y), rel=OBJECTIVE_RTOL)
 
 
+CVXPY = SolverOptions(solver="CLARABEL", fallback="SCS")
+"""The cvxpy path (the tests below patch ``cp.Problem.solve``)."""
+
+
 def _corrupting_solve(monkeypatch, status=None, corrupt=True):
     original = cp.Problem.solve
 
@@ -235,7 +239,7 @@ def _corrupting_solve(monkeypatch, status=None, corrupt=True):
 def test_optimal_but_bad_point_is_check_failed(monkeypatch):
     _, spec, lmis = _lyapunov_problem(SPECTRAL_RADIUS_STABLE, 0)
     _corrupting_solve(monkeypatch)
-    result = solve(spec, lmis)
+    result = solve(spec, lmis, options=CVXPY)
     assert result.status is Status.CHECK_FAILED and not result.verified
     assert {"lyap", "P_above_I"} <= {f.split("'")[1] for f in result.failed}
     assert "check fails" in result.message and result.hint
@@ -244,13 +248,13 @@ def test_optimal_but_bad_point_is_check_failed(monkeypatch):
 def test_inaccurate_bad_point_is_solver_inaccurate(monkeypatch):
     _, spec, lmis = _lyapunov_problem(SPECTRAL_RADIUS_STABLE, 0)
     _corrupting_solve(monkeypatch, status=cp.OPTIMAL_INACCURATE)
-    assert solve(spec, lmis).status is Status.SOLVER_INACCURATE
+    assert solve(spec, lmis, options=CVXPY).status is Status.SOLVER_INACCURATE
 
 
 def test_inaccurate_but_good_point_is_verified(monkeypatch):
     _, spec, lmis = _lyapunov_problem(SPECTRAL_RADIUS_STABLE, 0)
     _corrupting_solve(monkeypatch, status=cp.OPTIMAL_INACCURATE, corrupt=False)
-    result = solve(spec, lmis)
+    result = solve(spec, lmis, options=CVXPY)
     assert result.status is Status.VERIFIED
     assert result.solver["status"] == cp.OPTIMAL_INACCURATE
 
@@ -300,7 +304,7 @@ def test_solver_exception_becomes_solver_error_status(monkeypatch):
         raise cp.error.SolverError(f"{solver} exploded")
 
     monkeypatch.setattr(cp.Problem, "solve", boom)
-    result = solve(spec, lmis)
+    result = solve(spec, lmis, options=CVXPY)
     assert result.status is Status.SOLVER_ERROR and result.d is None
     assert calls == ["CLARABEL", "SCS"]
     assert "CLARABEL exploded" in result.message and "SCS exploded" in result.message
@@ -317,7 +321,7 @@ def test_fallback_is_used_only_when_the_first_solver_raises(monkeypatch):
         return original(self, *args, solver=solver, **kwargs)
 
     monkeypatch.setattr(cp.Problem, "solve", flaky)
-    result = solve(spec, lmis)
+    result = solve(spec, lmis, options=CVXPY)
     assert result.solver["name"] == "SCS" and "clarabel down" in result.solver["errors"]
     assert result.status is not Status.SOLVER_ERROR
 
