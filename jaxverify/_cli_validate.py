@@ -2,11 +2,13 @@
 
 Rebuilds the loop and the network from the certificate's settings, runs
 :func:`jaxverify.validate.validate_certificate` (Monte-Carlo in the ellipsoid, empirical RoA on
-a grid, and with ``--falsify`` the gradient falsifier), prints what failed and writes JSON.
+a grid, and with ``--falsify`` the gradient falsifier), prints what failed, writes JSON and
+with ``--plot`` a figure (:func:`jaxverify.plots.plot_validation`).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -30,6 +32,10 @@ def add_parser(sub) -> None:
     p.add_argument("--chunk-size", type=int, default=20_000, help="initial states per batch")
     p.add_argument("--weights", default=None, help="network weights (default: from the certificate)")
     p.add_argument("--json", default=None, help="write the report here")
+    p.add_argument("--plot", default=None, metavar="OUT.png",
+                   help="write a figure here: the certified ellipse, the empirical RoA grid, "
+                        "sample trajectories from the boundary with their transmissions, the "
+                        "region and range lines, and counterexample initial states")
     p.set_defaults(handler=run)
 
 
@@ -55,6 +61,9 @@ def run(args) -> int:
             raise CLIError(flag, f"expected an integer >= {lo}, got {value}")
     if not 0.0 <= args.boundary_fraction <= 1.0:
         raise CLIError("--boundary-fraction", f"expected a value in [0, 1], got {args.boundary_fraction}")
+    if args.plot and importlib.util.find_spec("matplotlib") is None:
+        raise CLIError("--plot", "the figure needs matplotlib, which is not installed "
+                                 "(pip install matplotlib)")
     try:
         doc = json.loads(Path(args.certificate).read_text())
     except (OSError, ValueError) as exc:
@@ -87,4 +96,9 @@ def run(args) -> int:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(out, indent=2))
         print(f"wrote {path}")
+    if args.plot:
+        from jaxverify.plots import plot_validation
+        from jaxverify.validate import figure_data
+
+        print(f"wrote {plot_validation(path=args.plot, **figure_data(report, cert, net))}")
     return 0

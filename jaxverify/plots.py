@@ -160,3 +160,108 @@ def plot_roa(certificates, path, W1, phi: float | None = None, labels=None,
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper right")
     return _save(plt, fig, path)
+
+
+def plot_validation(P1, path, *, roa_axes=None, roa_mask=None, x=None, transmitted=None,
+                    W1=None, p_bar=None, phi: float | None = None, counterexamples=None,
+                    title: str = "", margin: float = 1.3) -> Path:
+    """A validated certificate in the ``(x1, x2)`` plane (2-D states only).
+
+    Draws the certified ellipse ``x^T P1 x = 1``, the empirical RoA grid (converged points
+    light green, the others light red), sample trajectories with their transmission instants
+    (dots) and initial states (open circles), the region lines ``|W1_j x| = p_bar_j``
+    (dashed), the range lines ``|x1| = phi`` (dotted) and counterexample initial states (red
+    crosses).
+
+    Args:
+        P1: ``(2, 2)`` the certified ellipsoid.
+        path: the image file to write.
+        roa_axes, roa_mask: the grid axes ``(x1 values, x2 values)`` and the ``(len(x1),
+            len(x2))`` converged mask of :func:`jaxverify.validate.empirical_roa`; None: no grid.
+        x, transmitted: ``(K, steps + 1, 2)`` trajectories and their ``(K, steps)`` transmission
+            flags; None: no trajectories.
+        W1, p_bar: first-layer weights ``(a_1, 2)`` and bounds (scalar or ``(a_1,)``); both
+            needed for the region lines.
+        phi: if given, the lines ``|x1| = phi``.
+        counterexamples: ``(k, 2)`` initial states of failing runs; None or empty: none.
+        title: the axes title.
+        margin: axes extent as a multiple of the ellipse's extent (without a grid).
+
+    Raises:
+        ShapeError: an argument does not fit a 2-D state.
+    """
+    from jaxverify.errors import ShapeError
+
+    P1 = np.asarray(P1, np.float64)
+    if P1.shape != (2, 2):
+        raise ShapeError(f"expected P1 of shape (2, 2) for a 2-D plot, got {P1.shape}")
+    if (roa_axes is None) != (roa_mask is None):
+        raise ShapeError("expected roa_axes and roa_mask both given or both None")
+    if roa_mask is not None:
+        roa_axes = [np.asarray(a, np.float64) for a in roa_axes]
+        roa_mask = np.asarray(roa_mask, bool)
+        if len(roa_axes) != 2 or roa_mask.shape != tuple(len(a) for a in roa_axes):
+            raise ShapeError(f"expected a mask of shape (len(x1 axis), len(x2 axis)), got "
+                             f"{roa_mask.shape} for axes of {[len(a) for a in roa_axes]}")
+    if x is not None:
+        x = np.asarray(x, np.float64)
+        sent = np.zeros(x.shape[:2], bool) if transmitted is None else np.asarray(transmitted, bool)
+        if x.ndim != 3 or x.shape[2] != 2 or sent.shape[0] != x.shape[0] \
+                or sent.shape[1] not in (x.shape[1] - 1, x.shape[1]):
+            raise ShapeError(f"expected x of shape (K, steps + 1, 2) and transmitted (K, steps), "
+                             f"got {x.shape} and {sent.shape}")
+    if W1 is not None and p_bar is not None:
+        W1 = np.asarray(W1, np.float64)
+        if W1.ndim != 2 or W1.shape[1] != 2:
+            raise ShapeError(f"expected W1 of shape (a1, 2) for a 2-D plot, got {W1.shape}")
+    plt = _pyplot()
+    from matplotlib.patches import Patch
+
+    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    ell = _ellipse_points(P1)
+    if roa_mask is not None:
+        xlim = (roa_axes[0][0], roa_axes[0][-1])
+        ylim = (roa_axes[1][0], roa_axes[1][-1])
+    else:
+        extent = margin * np.abs(ell).max(axis=0)
+        xlim, ylim = (-extent[0], extent[0]), (-extent[1], extent[1])
+    if phi is not None and 1.05 * phi > xlim[1]:
+        xlim = (min(xlim[0], -1.05 * phi), 1.05 * phi)
+    handles = []
+    if roa_mask is not None:
+        from matplotlib.colors import ListedColormap
+
+        colors = ("#f6cfcb", "#d3ecd0")  # not converged, converged
+        ax.pcolormesh(roa_axes[0], roa_axes[1], roa_mask.T.astype(float), shading="nearest",
+                      cmap=ListedColormap(colors), vmin=0.0, vmax=1.0, rasterized=True)
+        handles += [Patch(color=colors[1], label=f"grid: converged ({roa_mask.mean():.1%})"),
+                    Patch(color=colors[0], label="grid: not converged")]
+    if x is not None:
+        for k in range(x.shape[0]):
+            line, = ax.plot(x[k, :, 0], x[k, :, 1], lw=0.9, alpha=0.9,
+                            label="sample trajectories" if k == 0 else None)
+            hits = x[k, :sent.shape[1]][sent[k]]
+            ax.plot(hits[:, 0], hits[:, 1], ".", ms=3, color=line.get_color(),
+                    label="transmissions" if k == 0 else None)
+            ax.plot(x[k, 0, 0], x[k, 0, 1], "o", mfc="none", ms=5, color=line.get_color())
+    ax.plot(ell[:, 0], ell[:, 1], color="k", lw=1.8, label="certified $x^T P_1 x = 1$")
+    if W1 is not None and p_bar is not None:
+        bar = np.broadcast_to(np.asarray(p_bar, np.float64), (W1.shape[0],))
+        _region_lines(ax, W1, bar, xlim, ylim, color="0.4", lw=0.6, ls="--", alpha=0.6,
+                      label=f"$|W_{{1,j}} x| = {bar[0]:g}$")
+    if phi is not None:
+        for s in (phi, -phi):
+            ax.axvline(s, color="k", lw=1.0, ls=":", label=f"$|x_1| = {phi:g}$" if s > 0 else None)
+    if counterexamples is not None and np.size(counterexamples):
+        ce = np.asarray(counterexamples, np.float64).reshape(-1, 2)
+        ax.plot(ce[:, 0], ce[:, 1], "x", color="red", ms=8, mew=2,
+                label=f"counterexample $x_0$ ({len(ce)})")
+    ax.plot(0, 0, "ks", ms=4)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_xlabel("$x_1$ (rad)")
+    ax.set_ylabel("$x_2$ (rad/s)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(handles=handles + ax.get_legend_handles_labels()[0], fontsize=7, loc="upper right")
+    return _save(plt, fig, path)

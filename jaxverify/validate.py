@@ -14,7 +14,8 @@ This module checks all of them on simulations, separately:
   empirical RoA area and the certificate's conservatism ``area(E) / empirical area``;
 * :func:`~jaxverify._falsify.falsify`: gradient ascent on violation scores from many starts;
 * :func:`validate_certificate`: all three for a :class:`~jaxverify.certificates._result.
-  Certificate`, with the trigger and bounds built from the certificate.
+  Certificate`, with the trigger and bounds built from the certificate;
+* :func:`figure_data`: its report as the arguments of :func:`jaxverify.plots.plot_validation`.
 
 Runs are counted per ``(vartheta, x0)`` pair; ``states`` counts the initial states that fail
 for at least one ``vartheta``. The equilibrium is ``x* = 0`` (bias-free networks).
@@ -39,8 +40,8 @@ from jaxverify.triggers import DynamicEventTrigger, Periodic, SelfTrigger
 
 __all__ = [
     "EmpiricalRoA", "Example", "FalsifierReport", "MonteCarloReport", "SampleTrajectories",
-    "ValidationReport", "ViolationStat", "empirical_roa", "falsify", "monte_carlo",
-    "sample_ellipsoid", "trigger_from_certificate", "validate_certificate",
+    "ValidationReport", "ViolationStat", "empirical_roa", "falsify", "figure_data",
+    "monte_carlo", "sample_ellipsoid", "trigger_from_certificate", "validate_certificate",
 ]
 
 SCHEMES = {"etc": "etc", "event_triggered": "etc", "stc": "stc", "self_triggered": "stc",
@@ -588,3 +589,35 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
     return ValidationReport(scheme, cert.status.value, cert.sound, mc, roa, fal,
                             tuple(failures), timings, float(boundary_fraction),
                             float(converge_tol))
+
+
+def figure_data(report: ValidationReport, cert: Certificate, net) -> dict:
+    """Keyword arguments of :func:`jaxverify.plots.plot_validation` (all but ``path``) for a
+    report of :func:`validate_certificate` on ``cert`` and ``net``.
+
+    ``P1`` is the upper-left ``net.n x net.n`` block of ``variables["P"]`` (as validated); the
+    trajectories are the report's sample rollouts (on the boundary of the ellipsoid when the
+    boundary samples outnumber them); ``counterexamples`` are the initial states of the
+    Monte-Carlo worst examples of every failed check and of the falsifier's confirmed
+    counterexamples (distinct rows, ``(k, n)``); the region lines use ``p_bar =
+    settings["delta_rho"]`` and need a hidden layer.
+    """
+    mc, roa, fal = report.monte_carlo, report.empirical_roa, report.falsifier
+    n = net.n
+    P1 = np.asarray(_need(cert.variables, "P", "variables", report.scheme), np.float64)[:n, :n]
+    x0s = [w.x0 for s in (mc.diverged, mc.x1_range, mc.preactivation, mc.input_limit,
+                          mc.alpha_negative) for w in s.worst]
+    x0s += [] if fal is None else [c.x0 for c in fal.counterexamples]
+    ces = np.unique(np.asarray(x0s, np.float64).reshape(-1, n), axis=0)
+    ratio = None if roa is None else roa.certified_to_empirical
+    title = (f"{report.scheme}, {cert.profile}: converged fraction {mc.converged_fraction:.4f}, "
+             f"certified/empirical area {'n/a' if ratio is None else f'{ratio:.3g}'}")
+    tr = mc.trajectories
+    hidden = len(net.weights) >= 2
+    return {"P1": P1, "roa_axes": None if roa is None else roa.axes,
+            "roa_mask": None if roa is None else roa.mask,
+            "x": None if tr is None else tr.x,
+            "transmitted": None if tr is None else tr.transmitted,
+            "W1": np.asarray(net.weights[0]) if hidden else None,
+            "p_bar": cert.settings.get("delta_rho") if hidden else None,
+            "phi": mc.x1_range.bound, "counterexamples": ces, "title": title}

@@ -1,5 +1,6 @@
 """`jaxverify validate` end to end on a hand-built certificate of a small stable loop."""
 
+import importlib.util
 import json
 
 import numpy as np
@@ -19,7 +20,8 @@ def _lqr(A, B, iters=20000):
     return K
 
 
-def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
+def _stable_certificate(tmp_path):
+    """A certificate file for the LQR-controlled pendulum: its Lyapunov ellipse, |x1| <= 0.1."""
     loop = pendulum()
     A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
     K = _lqr(A, B)
@@ -35,8 +37,13 @@ def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
                 "iqc": [{"name": "off_by_one", "filter": "slope"}]}
     cert = Certificate(scheme="etc", profile="sound", status="verified",
                        variables={"P": P, "Xi1": np.eye(2), "Xi2": np.eye(2)}, settings=settings)
-    cert_path, out_path = tmp_path / "cert.json", tmp_path / "report.json"
+    cert_path = tmp_path / "cert.json"
     cert_path.write_text(json.dumps(cert.to_json_dict()))
+    return cert_path
+
+
+def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
+    cert_path, out_path = _stable_certificate(tmp_path), tmp_path / "report.json"
     code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
                  "--grid", "9", "--chunk-size", "100", "--json", str(out_path)])
     out = capsys.readouterr().out
@@ -45,6 +52,28 @@ def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
     assert report["samples"] == 200 and report["diverged"] == 0
     assert report["premise_violations"]["x1_range"]["count"] == 0
     assert "survived" in out or "FAILED" in out
+
+
+def test_validate_cli_plot(tmp_path, capsys, x64):
+    png = tmp_path / "figs" / "validation.png"
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)), "--samples",
+                 "200", "--steps", "300", "--grid", "21", "--chunk-size", "100", "--plot",
+                 str(png)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f"wrote {png}" in out.splitlines()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_validate_cli_plot_without_matplotlib(tmp_path, capsys, monkeypatch):
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "matplotlib" else find_spec(name, *a))
+    png = tmp_path / "validation.png"
+    code = main(["validate", "--certificate", str(tmp_path / "absent.json"), "--plot", str(png)])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE and "error: --plot:" in err and "matplotlib" in err
+    assert not png.exists()
 
 
 def test_validate_cli_bad_certificate(tmp_path, capsys):

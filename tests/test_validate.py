@@ -329,3 +329,69 @@ def test_validate_certificate_rejects_unknown_scheme(setup):
         validate.validate_certificate(cert, loop, network_from_weights([-K]),
                                       key=jax.random.key(0), samples=4, steps=5, grid=0,
                                       falsify=False)
+
+
+def _png_pixels(path):
+    import matplotlib.image
+
+    return matplotlib.image.imread(str(path))[..., :3]
+
+
+def _count_color(img, rgb, tol=0.02):
+    return int(np.all(np.abs(img - np.asarray(rgb)) <= tol, axis=-1).sum())
+
+
+def test_plot_validation_draws_each_part(tmp_path):
+    """Synthetic figure data: the grid's two colours, and the red counterexample markers only
+    when counterexamples are given."""
+    from jaxverify.errors import ShapeError
+    from jaxverify.plots import plot_validation
+
+    P1 = np.array([[4.0, 0.5], [0.5, 1.0]])
+    axes = (np.linspace(-1.0, 1.0, 21), np.linspace(-2.0, 2.0, 21))
+    X1, X2 = np.meshgrid(*axes, indexing="ij")
+    mask = X1**2 + 0.5 * X2**2 <= 0.8
+    t = np.linspace(0.0, 1.0, 31)
+    x0 = np.array([[0.5, 0.0], [0.0, 1.0]])
+    x = x0[:, None, :] * np.exp(-5 * t)[None, :, None]
+    sent = np.zeros((2, 30), bool)
+    sent[:, ::5] = True
+    kw = {"roa_axes": axes, "roa_mask": mask, "x": x, "transmitted": sent,
+          "W1": [[1.0, 0.2], [-0.3, 1.0]], "p_bar": 0.8, "phi": 0.73, "title": "etc, sound"}
+    with_ce = plot_validation(P1, tmp_path / "a" / "with.png",
+                              counterexamples=[[0.3, 0.4], [-0.2, -0.6]], **kw)
+    without = plot_validation(P1, tmp_path / "without.png", **kw)
+    assert with_ce == tmp_path / "a" / "with.png" and with_ce.stat().st_size > 10_000
+    img, ref = _png_pixels(with_ce), _png_pixels(without)
+    red = (1.0, 0.0, 0.0)
+    assert _count_color(img, red) > 20 and _count_color(ref, red) == 0
+    converged, not_converged = (0xd3 / 255, 0xec / 255, 0xd0 / 255), \
+        (0xf6 / 255, 0xcf / 255, 0xcb / 255)
+    assert _count_color(ref, converged) > 1000 and _count_color(ref, not_converged) > 1000
+    bare = _png_pixels(plot_validation(P1, tmp_path / "bare.png"))
+    assert _count_color(bare, converged) == 0
+
+    with pytest.raises(ShapeError, match="mask"):
+        plot_validation(P1, tmp_path / "bad.png", roa_axes=axes, roa_mask=mask[:-1])
+    with pytest.raises(ShapeError, match="P1"):
+        plot_validation(np.eye(3), tmp_path / "bad.png")
+
+
+def test_figure_data_of_a_validation(setup):
+    """figure_data collects the validated P1, the grid, the trajectories and every failing
+    initial state; a flipped (diverging) controller gives counterexamples inside the ellipse."""
+    loop, K, ellipse = setup
+    P1 = ellipse(SMALL_X1)
+    for gain, failing in ((-K, False), (K, True)):
+        rep = validate.validate_certificate(
+            _certificate(P1), loop, network_from_weights([gain]), key=jax.random.key(0),
+            samples=100, steps=STEPS, grid=9, falsify=False)
+        data = validate.figure_data(rep, _certificate(P1), network_from_weights([gain]))
+        np.testing.assert_array_equal(data["P1"], P1)
+        assert data["roa_mask"].shape == (9, 9) and len(data["roa_axes"]) == 2
+        assert data["x"].shape == (8, STEPS + 1, 2) and data["transmitted"].shape == (8, STEPS)
+        assert data["W1"] is None and data["p_bar"] is None and data["phi"] == PHI
+        assert data["title"].startswith("etc, sound: converged fraction")
+        ces = data["counterexamples"]
+        assert (len(ces) > 0) == failing
+        assert np.all(np.einsum("ki,ij,kj->k", ces, P1, ces) <= 1 + BOUNDARY_TOL)
