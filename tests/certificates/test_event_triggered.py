@@ -1,7 +1,8 @@
 """Theorem 1 (ma1) against the proof, evaluated on simulated trajectories.
 
-The trajectories are simulated here, in NumPy, from (sys), (fil) and (dnn) directly (not from
-``Loop.A``.. nor from the module under test). zeta(k) is built from its definition in the proof,
+The trajectories are simulated in NumPy by :func:`jaxverify.diagnose.simulate`, from (sys), (fil)
+and (dnn) directly (not from ``Loop.A``.. nor from the module under test). zeta(k) is built from
+its definition in the proof (:func:`jaxverify.diagnose.zeta`, shared with the proof trace),
 and every identity of (81), (82)-(87), (as2), (dnnqc) is checked by evaluating the quantities the
 proof names (V, H_1, H_2, H_3 from chi_1, chi_2, y; beta; r; p, m) along the trajectory.
 """
@@ -11,10 +12,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxverify import diagnose
 from jaxverify.certificates.event_triggered import (
     LMI_SENSE, Theorem1Structure, decision_shapes, lmi_sense, range_lmi, region_lmis,
     theorem1_blocks, theorem1_lmis, theorem1_lmis_over_range, time_triggered_lmi,
 )
+from jaxverify.diagnose import omega_wirtinger, sq, wirtinger_rhs, y, zeta
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.systems import pendulum
 
@@ -35,57 +38,12 @@ def small_net(rng, widths=(4, 3), n=2, m=1, scale=1.2):
     return [rng.normal(size=(sizes[i + 1], sizes[i])) * scale / np.sqrt(sizes[i]) for i in range(len(sizes) - 1)]
 
 
-def net_forward(weights, x):
-    """(dnn) bias-free: pre-activations p (hidden), activations m (hidden), u."""
-    ps, ms, h = [], [], x
-    for W in weights[:-1]:
-        p = W @ h
-        h = np.tanh(p)
-        ps.append(p)
-        ms.append(h)
-    return np.concatenate(ps), np.concatenate(ms), weights[-1] @ h
-
-
 def simulate(loop, weights, x0, xi0, kq, theta_j, vartheta, extra=2):
-    """ZOH from k_q on: u(k) = pi(x(k_q)) for k >= k_q (pi(x(k)) before k_q)."""
-    pl, fl = loop.plant, loop.iqc
-    AG, BG, FG, CG, DG = (_np(getattr(pl, k)) for k in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma"))
-    AP, BP, FP, CP, DP, GP = (_np(getattr(fl, k)) for k in ("A_Phi", "B_Phi", "F_Phi", "C_Phi", "D_Phi", "G_Phi"))
-    K = theta_j + vartheta + extra
-    x, xi = [np.asarray(x0, float)], [np.asarray(xi0, float)]
-    rec = {k: [] for k in ("omega", "r", "p", "m", "u", "x_held")}
-    for k in range(K):
-        held = x[kq] if k >= kq else x[k]
-        p, mv, u = net_forward(weights, held)
-        nu = CG @ x[k] + DG @ u
-        omega = nu - np.sin(nu)  # Theta of Section 5
-        rec["r"].append(CP @ xi[k] + DP @ nu + GP @ omega)
-        x.append(AG @ x[k] + BG @ u + FG @ omega)
-        xi.append(AP @ xi[k] + BP @ nu + FP @ omega)
-        for key, val in (("omega", omega), ("p", p), ("m", mv), ("u", u), ("x_held", held)):
-            rec[key].append(val)
-    out = {k: np.array(v) for k, v in rec.items()}
-    out["x"], out["xi"] = np.array(x), np.array(xi)
-    out["eta"] = np.hstack([out["x"], out["xi"]])
-    out.update(kq=kq, tj=theta_j, tj1=theta_j + vartheta, vartheta=vartheta)
-    return out
-
-
-def zeta(tr, k):
-    """zeta(k) from its definition (proof of Theorem 1)."""
-    x, tj, tj1 = tr["x"], tr["tj"], tr["tj1"]
-    return np.concatenate([
-        tr["eta"][k], tr["m"][k], tr["omega"][k], x[tj], x[tj1],
-        x[tj : k + 1].mean(axis=0), x[k : tj1 + 1].mean(axis=0), x[tr["kq"]],
-    ])
-
-
-def y(tr, s):
-    return tr["x"][s + 1] - tr["x"][s]
-
-
-def sq(v, M):
-    return float(v @ M @ v)
+    """ZOH from k_q on: u(k) = pi(x(k_q)) for k >= k_q (pi(x(k)) before k_q); one window."""
+    tr = diagnose.simulate(loop, weights, (np.tanh,) * (len(weights) - 1), x0, xi0,
+                           theta_j + vartheta + extra, lambda k, x, x_hat, st: (k <= kq, st))
+    tr.update(kq=kq, tj=theta_j, tj1=theta_j + vartheta, vartheta=vartheta)
+    return tr
 
 
 def spd(rng, k, scale=1.0):
@@ -127,12 +85,6 @@ def H2(tr, k, T1):
 def H3(tr, k, T2):
     tj, tj1 = tr["tj"], tr["tj1"]
     return (k - tj) * (sq(y(tr, tj1), T2) - sum(sq(y(tr, s), T2) for s in range(k, tj1 + 1)))
-
-
-def omega_wirtinger(tr, a, b, factor=2.0):
-    """Col(x_b - x_a, x_b + x_a - factor * mean_{a..b} x): the Omega of (82)/(83)."""
-    x = tr["x"]
-    return np.concatenate([x[b] - x[a], x[b] + x[a] - factor * x[a : b + 1].mean(axis=0)])
 
 
 def close(a, b, scale=1.0):
@@ -256,18 +208,6 @@ def test_lemma1_sector_qc_85(setup):
         close(qc, 2.0 * np.sum(gamma * (sigma * dp - dm) * (dm - rho * dp)))
         assert qc >= -1e-15
         assert sq(b["G3"] @ ze, bad) < 0
-
-
-def wirtinger_rhs(tr, k, N1, N2, T1, T2, ze, factor=2.0):
-    """Right sides of (82), (83) with Omega from the trajectory, N_i of size nbar x 2n."""
-    tj, tj1 = tr["tj"], tr["tj1"]
-    out = []
-    for N, T, tau, om in ((N1, T1, k - tj, omega_wirtinger(tr, tj, k, factor)),
-                          (N2, T2, tj1 - k, omega_wirtinger(tr, k, tj1, factor))):
-        TT = np.block([[T, 0 * T], [0 * T, 3 * T]])
-        v = N.T @ ze
-        out.append(tau * v @ np.linalg.solve(TT, v) + 2.0 * ze @ N @ om)
-    return out
 
 
 @window
