@@ -278,10 +278,10 @@ def _add_certify(sub) -> None:
                    help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
                         "chordal_decomposition_enable=false")
     p.add_argument("--eps-margin", type=float, default=None,
-                   help="margin imposed on strict LMIs in the solve (default 1e-6); the float64 "
+                   help="margin imposed on strict LMIs in the solve (default 1e-5); the float64 "
                         "check still only needs 1e-9")
     p.add_argument("--nonstrict-margin", type=float, default=None,
-                   help="margin imposed on nonstrict LMIs in the solve (default 1e-7)")
+                   help="margin imposed on nonstrict LMIs in the solve (default 1e-6)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,..",
                    help=f"sweep a setting (repeatable; the product is run): {', '.join(GRID_NAMES)}")
     p.add_argument("--search-delta-rho", default=None, metavar="LO,HI",

@@ -30,3 +30,16 @@ def test_validate_throughput_quick(paper_weights_dir):
     result = run_quick("validate_throughput.py", "validate_throughput_float32_quick.json")
     assert result["samples"] == 10_000 and result["steps"] == 200
     assert result["trajectory_steps_per_s"] > 0 and result["diverged"] >= 0
+
+
+@pytest.mark.slow
+def test_sdp_solve_quick(paper_weights_dir):
+    result = run_quick("sdp_solve.py", "sdp_solve_quick.json")
+    rows = {(r["network"], r["solver"]): r["result"] for r in result["rows"]}
+    paper = rows[("paper 32x32", "IPM")]
+    assert paper["cold"]["status"] == "verified" and paper["variables"] == 771
+    assert paper["cold"]["objective"] == pytest.approx(1.9648, rel=1e-3)  # Clarabel: 1.9648
+    ours, theirs = rows[("random 8x8", "IPM")], rows[("random 8x8", "CLARABEL")]
+    assert ours["cold"]["status"] == theirs["cold"]["status"]
+    if ours["cold"]["status"] == "verified":
+        assert ours["cold"]["objective"] == pytest.approx(theirs["cold"]["objective"], rel=1e-3)

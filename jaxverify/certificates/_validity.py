@@ -31,6 +31,8 @@ from jaxverify.certificates._sdp import LMI
 from jaxverify.errors import SettingError
 from jaxverify.systems import pendulum_sector, pendulum_slope, x_minus_sin_x
 
+_FLOAT32_HINT = ("; the filter was built in float32, which rounds its bounds: build the loop "
+                 "inside jax.enable_x64(True)")
 IQC_TOL = 1e-12
 """Relative slack when comparing a filter's l_s, m_s with the nonlinearity's true bounds."""
 GAP_INTERSAMPLE = "state constraint |x1|<=phi only proven at sampling instants"
@@ -163,7 +165,8 @@ def iqc_check(loop: Any) -> tuple[dict, tuple[str, ...]]:
                     reasons.append(
                         f"off-by-one IQC filter with [m_s, l_s] = [{m_s:g}, {l_s:g}], which does "
                         f"not contain the slope range [{slope[0]:g}, {slope[1]:g}] of x - sin x "
-                        f"on |x| <= {phi:g} (Lemma 8 needs the slope; DESIGN item 2)")
+                        f"on |x| <= {phi:g} (Lemma 8 needs the slope; DESIGN item 2)"
+                        + _FLOAT32_HINT * (np.asarray(iqc.D_Phi).dtype == np.float32))
         elif name == "sector" and size == 2:
             s, p = float(M[row, row + 1]), float(-M[row, row] / 2)  # lower + upper, lower*upper
             disc = math.sqrt(max(s * s - 4 * p, 0.0))
@@ -171,7 +174,8 @@ def iqc_check(loop: Any) -> tuple[dict, tuple[str, ...]]:
             entry.update(lower=lower, upper=upper)
             if known and (lower > sector[0] + IQC_TOL or upper < sector[1] * (1 - IQC_TOL)):
                 reasons.append(f"sector IQC [{lower:g}, {upper:g}] does not contain the sector "
-                               f"[{sector[0]:g}, {sector[1]:g}] of x - sin x on |x| <= {phi:g}")
+                               f"[{sector[0]:g}, {sector[1]:g}] of x - sin x on |x| <= {phi:g}"
+                               + _FLOAT32_HINT * (np.asarray(iqc.M_Theta).dtype == np.float32))
         blocks.append(entry)
         row += size
     if not known:
