@@ -65,8 +65,8 @@ class IPMOptions:
 
     tol_gap: float = 1e-6
     tol_feas: float = 1e-9
-    tol_infeas: float = 1e-9
-    tol_infeas_stalled: float = 1e-6
+    tol_infeas: float = 1e-6
+    tol_infeas_stalled: float = 1e-4
     tol_compl: float = 1e-8
     tol_stagnation: float = 1e-7
     tol_stagnation_compl: float = 1e-5
@@ -370,8 +370,9 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
         rel_gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
         compl = nu * mu / (1.0 + abs(pobj))
         if VERBOSE:
+            ray = np.linalg.norm(cs - rp) / dobj if dobj > 0 else np.inf
             print(f"{it:3d} pobj {pobj:+.8e} dobj {dobj:+.8e} gap {rel_gap:.1e} rp {rel_p:.1e} "
-                  f"rd {rel_d:.1e} mu {mu:.1e}")
+                  f"rd {rel_d:.1e} mu {mu:.1e} ray {ray:.1e}")
         if rel_d <= options.tol_feas:
             y_feas = y.copy()
             prev.append(pobj)
