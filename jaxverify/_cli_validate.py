@@ -2,8 +2,9 @@
 
 Rebuilds the loop and the network from the certificate's settings, runs
 :func:`jaxverify.validate.validate_certificate` (Monte-Carlo in the ellipsoid, empirical RoA on
-a grid, and with ``--falsify`` the gradient falsifier), prints what failed, writes JSON and
-with ``--plot`` a figure (:func:`jaxverify.plots.plot_validation`).
+a grid, with ``--falsify`` the gradient falsifier, and with ``--diagnose`` the proof diagnosis
+of their counterexamples), prints what failed, writes JSON and with ``--plot`` a figure
+(:func:`jaxverify.plots.plot_validation`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,11 @@ def add_parser(sub) -> None:
                    help="fraction of the samples on the ellipsoid's boundary")
     p.add_argument("--grid", type=int, default=201, help="grid points per axis (0: no RoA grid)")
     p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
+    p.add_argument("--diagnose", action="store_true",
+                   help="event-triggered (Theorem 1) certificates: trace the proof along up to 8 "
+                        "counterexamples (the falsifier's, then the Monte-Carlo worst) and report "
+                        "the first failing inequality of each (JSON keys diagnosis, "
+                        "diagnosis_summary); one NumPy simulation of --steps steps per example")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed")
     p.add_argument("--chunk-size", type=int, default=20_000, help="initial states per batch")
     p.add_argument("--weights", default=None, help="network weights (default: from the certificate)")
@@ -78,7 +84,7 @@ def run(args) -> int:
         report = validate_certificate(
             cert, loop, net, key=jax.random.key(args.seed), samples=args.samples, steps=args.steps,
             boundary_fraction=args.boundary_fraction, grid=args.grid, falsify=args.falsify,
-            chunk_size=args.chunk_size, progress=True)
+            chunk_size=args.chunk_size, progress=True, diagnose=args.diagnose)
     out = report.to_json_dict()
     print(f"certificate: {cert.scheme}, profile {cert.profile}, status {cert.status.value}, "
           f"sound {cert.sound}")
@@ -90,6 +96,10 @@ def run(args) -> int:
     if out.get("empirical_roa"):
         print(f"empirical RoA area {out['empirical_roa']['area']:.4g}, certified/empirical "
               f"{out['empirical_roa']['certified_to_empirical']:.4g}")
+    if out["diagnosis"] is not None:
+        counts = ", ".join(f"{k} {v}" for k, v in out["diagnosis_summary"].items())
+        print(f"proof diagnosis of {len(out['diagnosis'])} examples: "
+              f"{out['diagnosis_note'] or counts or 'no examples'}")
     print("survived" if report.survived else "FAILED: " + "; ".join(report.failures))
     if args.json:
         path = Path(args.json)

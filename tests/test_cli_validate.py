@@ -4,6 +4,7 @@ import importlib.util
 import json
 
 import numpy as np
+import pytest
 import scipy.linalg as sla
 
 from jaxverify.certificates import Certificate
@@ -20,8 +21,9 @@ def _lqr(A, B, iters=20000):
     return K
 
 
-def _stable_certificate(tmp_path):
-    """A certificate file for the LQR-controlled pendulum: its Lyapunov ellipse, |x1| <= 0.1."""
+def _stable_certificate(tmp_path, flipped=False):
+    """A certificate file for the LQR-controlled pendulum: its Lyapunov ellipse, |x1| <= 0.1
+    (``flipped``: the same file for the destabilising network u = +K x)."""
     loop = pendulum()
     A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
     K = _lqr(A, B)
@@ -30,7 +32,7 @@ def _stable_certificate(tmp_path):
     P = np.zeros((3, 3))
     P[:2, :2], P[2, 2] = P1, 1e-6
     weights = tmp_path / "net"
-    save_weights(network_from_weights([-K]), weights)
+    save_weights(network_from_weights([K if flipped else -K]), weights)
     settings = {"n": 2, "eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "vartheta_min": 1,
                 "vartheta_max": 2, "delta_rho": 50.0, "saturation": "none", "phi": 0.73,
                 "weights": str(weights), "u_max": None,
@@ -52,6 +54,30 @@ def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
     assert report["samples"] == 200 and report["diverged"] == 0
     assert report["premise_violations"]["x1_range"]["count"] == 0
     assert "survived" in out or "FAILED" in out
+    assert report["diagnosis"] is None and report["diagnosis_summary"] is None  # no --diagnose
+    assert "proof diagnosis" not in out
+
+
+@pytest.mark.parametrize("flipped", [False, True])
+def test_validate_cli_diagnose(tmp_path, capsys, x64, flipped):
+    """--diagnose adds the proof diagnosis: the stable loop has no counterexample to trace; the
+    flipped one has, each skipped (this hand-built certificate lacks Theorem 1's T_i, N_i, ..)."""
+    cert_path, out_path = _stable_certificate(tmp_path, flipped), tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
+                 "--grid", "0", "--chunk-size", "100", "--diagnose", "--json", str(out_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    report = json.loads(out_path.read_text())
+    assert report["diagnosis_note"] == "" and report["empirical_roa"] is None
+    diagnosis, summary = report["diagnosis"], report["diagnosis_summary"]
+    if not flipped:
+        assert diagnosis == [] and summary == {}
+        assert "proof diagnosis of 0 examples: no examples" in out.splitlines()
+        return
+    assert 0 < len(diagnosis) <= 8 and summary == {"skipped": len(diagnosis)}
+    assert diagnosis[0]["source"] == "diverged" and "missing" in diagnosis[0]["reason"]
+    assert f"proof diagnosis of {len(diagnosis)} examples: skipped {len(diagnosis)}" \
+        in out.splitlines()
 
 
 def test_validate_cli_plot(tmp_path, capsys, x64):

@@ -12,11 +12,15 @@ import scipy.linalg as sla
 from jaxverify import validate
 from jaxverify._falsify import SCORES, falsify
 from jaxverify.certificates._result import Certificate
+from jaxverify.certificates._sdp import SolverOptions
+from jaxverify.certificates.event_triggered import certify_event_triggered
+from jaxverify.diagnose import CHECKS, proof_trace_event_triggered
 from jaxverify.errors import CertificateFormatError, SettingError
 from jaxverify.network import forward, network_from_weights, preactivations
 from jaxverify.simulate import CONVERGE_TOL, rollout
 from jaxverify.systems import pendulum
 from jaxverify.triggers import DynamicEventTrigger, Periodic, SelfTrigger
+from tests.certificates.conftest import lqr_weights
 
 BOUNDARY_TOL = 1e-12  # float64: x^T P1 x = 1 on the boundary samples
 PHI = 0.73
@@ -24,6 +28,7 @@ STEPS = 400  # Monte-Carlo rollouts: the LQR loop below converges to 1e-3 in ~25
 FALSIFY_STEPS = 150
 SMALL_X1 = 0.1  # |x1| extent of the benign ellipse: the nonlinearity is ~x1^3/6 there
 ETC = {"eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "Xi1": np.eye(2), "Xi2": np.eye(2)}
+DIAGNOSE_STEPS = 300  # Monte-Carlo and proof-trace steps of the Theorem 1 diagnosis tests
 
 
 def lqr(A, B, Q, R, iters=20000):
@@ -292,6 +297,8 @@ def test_validate_certificate_json(setup):
     assert doc["diverged"] == 0 and doc["premise_violations"]["x1_range"]["count"] == 0
     assert rep.survived == (doc["failures"] == [])
     assert rep.grid_mask.shape == (9, 9) and rep.trajectories.x.shape[1] == STEPS + 1
+    assert rep.diagnosis is None and doc["diagnosis"] is None  # only when asked for
+    assert doc["diagnosis_summary"] is None and doc["timings"]["diagnosis_s"] == 0.0
 
 
 def test_validate_certificate_builds_triggers(setup):
@@ -395,3 +402,116 @@ def test_figure_data_of_a_validation(setup):
         ces = data["counterexamples"]
         assert (len(ces) > 0) == failing
         assert np.all(np.einsum("ki,ij,kj->k", ces, P1, ces) <= 1 + BOUNDARY_TOL)
+
+
+# ------------------------------------------------------------ proof diagnosis (Theorem 1)
+
+
+@pytest.fixture(scope="module")
+def theorem1():
+    """A sound, verified Theorem 1 certificate of a small tanh network (as in test_diagnose)."""
+    with jax.enable_x64(True):
+        loop = pendulum(with_sector=True)
+        net = network_from_weights(lqr_weights(), u_max=0.7)
+        cert = certify_event_triggered(loop, net, delta_rho=0.3, eps1=0.003, eps2=0.002,
+                                       vartheta_min=1, vartheta_max=5,
+                                       options=SolverOptions(fallback=None))
+    assert cert.verified and cert.sound, cert.message
+    return cert, loop, net
+
+
+def _diagnosed_validation(cert, loop, net):
+    return validate.validate_certificate(cert, loop, net, key=jax.random.key(0), samples=20,
+                                         steps=DIAGNOSE_STEPS, grid=0, falsify=False,
+                                         diagnose=True)
+
+
+def test_diagnosis_of_another_network_fails_at_86(theorem1, x64):
+    """The certificate applied to its network with the output layer negated: every run
+    diverges, and the proof trace of the worst ones names (86), as in test_diagnose."""
+    cert, loop, net = theorem1
+    other = network_from_weights([*net.weights[:-1], -net.weights[-1]], u_max=net.u_max)
+    rep = _diagnosed_validation(cert, loop, other)
+    assert rep.monte_carlo.diverged.count == rep.monte_carlo.runs and not rep.survived
+    diag = rep.diagnosis
+    assert 0 < len(diag) <= 8 and rep.diagnosis_note == ""
+    sources = [d.source for d in diag]
+    assert sources[0] == "diverged"
+    assert sources == sorted(sources, key=validate.MC_KINDS.index)  # diverged first
+    assert len({(tuple(d.x0), d.vartheta) for d in diag}) == len(diag)  # distinct runs
+    hits = [d for d in diag if d.first_failure == "per_step_86"]
+    assert hits
+    d = hits[0]
+    trace = proof_trace_event_triggered(cert, loop, other, d.x0, d.vartheta, DIAGNOSE_STEPS)
+    assert trace.first_failure == ("per_step_86", d.step, d.value) and d.value > 0
+    doc = json.loads(json.dumps(rep.to_json_dict(), allow_nan=False))
+    assert len(doc["diagnosis"]) == len(diag)
+    assert doc["diagnosis"][0]["source"] == "diverged"
+    assert doc["diagnosis_summary"]["per_step_86"] == len(hits)
+    assert sum(doc["diagnosis_summary"].values()) == len(diag)
+    assert list(doc["diagnosis_summary"]) == sorted(
+        doc["diagnosis_summary"], key=[*CHECKS, "none", "skipped"].index)
+    assert doc["timings"]["diagnosis_s"] > 0
+    two = validate.diagnose_examples(rep, cert, loop, other, steps=DIAGNOSE_STEPS, limit=2)
+    assert [(x.source, x.vartheta, x.first_failure, x.step) for x in two] == \
+        [(x.source, x.vartheta, x.first_failure, x.step) for x in diag[:2]]
+
+
+def test_diagnosis_of_a_sound_certificate(theorem1, x64):
+    """The certificate with its own network: the examples found (none expected) trace with no
+    failure; states on the ellipse injected as examples do too, one outside by round-off is
+    scaled onto the ellipse, one clearly outside is skipped with the reason."""
+    cert, loop, net = theorem1
+    rep = _diagnosed_validation(cert, loop, net)
+    assert all(d.first_failure == "none" for d in rep.diagnosis), rep.diagnosis
+    doc = json.loads(json.dumps(rep.to_json_dict(), allow_nan=False))
+    assert {"diagnosis", "diagnosis_summary", "diagnosis_note"} <= set(doc)
+    assert doc["diagnosis_summary"] == ({"none": len(rep.diagnosis)} if rep.diagnosis else {})
+
+    P1 = np.asarray(cert.variables["P"])[:2, :2]
+    edge = np.linalg.cholesky(np.linalg.inv(P1)) @ np.array([1.0, 0.0])  # x^T P1 x = 1
+    examples = (validate.Example(edge * (1 + 1e-13), 3, 1.0, None),
+                validate.Example(-0.5 * edge, 5, 0.5, None),
+                validate.Example(edge * 1.01, 1, 0.0, None),
+                validate.Example(edge * (1 + 1e-13), 3, 0.0, None))  # a repeat: dropped
+    mc = rep.monte_carlo
+    injected = dataclasses.replace(rep, monte_carlo=dataclasses.replace(
+        mc, diverged=dataclasses.replace(mc.diverged, worst=examples)))
+    scaled, inner, outside = validate.diagnose_examples(injected, cert, loop, net,
+                                                        steps=DIAGNOSE_STEPS)
+    assert (scaled.first_failure, scaled.source, scaled.vartheta) == ("none", "diverged", 3)
+    assert scaled.x0 @ P1 @ scaled.x0 <= 1.0 + 1e-15
+    np.testing.assert_allclose(scaled.x0, edge, rtol=2e-13)
+    assert inner.first_failure == "none" and inner.step is None and inner.value is None
+    assert outside.first_failure == "skipped" and "ellipse" in outside.reason
+    assert validate.diagnosis_summary((scaled, inner, outside)) == {"none": 2, "skipped": 1}
+
+
+@pytest.mark.parametrize("scheme", ["self_triggered", "time_triggered"])
+def test_diagnosis_of_other_schemes_is_empty_with_a_note(setup, scheme):
+    loop, K, ellipse = setup
+    cert = _certificate(ellipse(SMALL_X1), scheme)
+    rep = validate.validate_certificate(cert, loop, network_from_weights([K]),
+                                        key=jax.random.key(0), samples=8, steps=50, grid=0,
+                                        falsify=False, diagnose=True)
+    assert rep.monte_carlo.diverged.count > 0  # there were examples to diagnose
+    assert rep.diagnosis == () and rep.diagnosis_note == "proof diagnosis implemented for " \
+        "Theorem 1 only"
+    doc = rep.to_json_dict()
+    assert doc["diagnosis"] == [] and doc["diagnosis_summary"] == {}
+    assert doc["diagnosis_note"] == rep.diagnosis_note
+
+
+def test_diagnosis_of_a_certificate_without_theorem1_variables(setup):
+    """A hand-built "etc" certificate (P, Xi only) of a diverging loop: each example is
+    recorded as skipped, with the trace's reason."""
+    loop, K, ellipse = setup
+    rep = validate.validate_certificate(
+        _certificate(ellipse(SMALL_X1)), loop, network_from_weights([K]), key=jax.random.key(0),
+        samples=100, steps=STEPS, grid=0, falsify=False, diagnose=True)
+    assert rep.diagnosis and rep.diagnosis_note == ""
+    assert {d.first_failure for d in rep.diagnosis} == {"skipped"}
+    assert all("missing" in d.reason and "T1" in d.reason for d in rep.diagnosis)
+    with pytest.raises(SettingError, match="limit"):
+        validate.diagnose_examples(rep, _certificate(ellipse(SMALL_X1)), loop,
+                                   network_from_weights([K]), steps=10, limit=0)
