@@ -272,8 +272,9 @@ def _add_certify(sub) -> None:
                         "ignore it (recorded as unsound)")
     p.add_argument("--solver", default="IPM",
                    help="IPM (built in, default) or a cvxpy solver name (CLARABEL, SCS, ...)")
-    p.add_argument("--fallback", default="CLARABEL",
-                   help="solver tried if the first fails ('none' for none)")
+    p.add_argument("--fallback", default="none",
+                   help="solver tried if the first fails, e.g. CLARABEL (minutes at the paper's "
+                        "size; default none)")
     p.add_argument("--solver-opt", action="append", default=[], metavar="KEY=VALUE",
                    help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
                         "chordal_decomposition_enable=false")

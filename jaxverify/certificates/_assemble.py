@@ -44,10 +44,12 @@ OBJECTIVES = ("trace", "logdet")
 SATURATION_MODES = ("model", "ignore")
 CLARABEL_TOLERANCES = (("tol_feas", 1e-8), ("tol_gap_abs", 1e-8), ("tol_gap_rel", 1e-8))
 """Clarabel's own default tolerances (tighter ones cost iterations and end "inaccurate")."""
-DEFAULT_OPTIONS = SolverOptions(solver="IPM", fallback="CLARABEL", eps=1e-5, nonstrict_eps=1e-6,
-                                fallback_kwargs=CLARABEL_TOLERANCES)
-"""Solver options of the ``certify_*`` functions when none are given: the built-in IPM, with
-Clarabel when the IPM stops without a feasible point.
+DEFAULT_OPTIONS = SolverOptions(solver="IPM", fallback=None, eps=1e-5, nonstrict_eps=1e-6)
+"""Solver options of the ``certify_*`` functions when none are given: the built-in IPM alone.
+When it stops without a feasible point and without an infeasibility certificate (problems at
+the edge of feasibility), the result is ``solver_error`` with a hint; Clarabel as fallback
+(``SolverOptions(fallback="CLARABEL", fallback_kwargs=CLARABEL_TOLERANCES)``, CLI
+``--fallback CLARABEL``) then takes minutes on the paper's network, so it is not the default.
 
 The margins imposed in the solve (``eps`` on strict, ``nonstrict_eps`` on nonstrict LMIs) are
 larger than the solver's residuals, so that the returned point passes the float64 check, which

@@ -572,8 +572,11 @@ def _run_ipm(compiled: CompiledProblem, options: SolverOptions):
     status = {"optimal": cp.OPTIMAL, "feasible": cp.OPTIMAL_INACCURATE,
               "infeasible": cp.INFEASIBLE}.get(res.status)
     if status is None:
-        raise cp.error.SolverError(f"IPM stopped ({res.status}) after {res.iterations} "
-                                   f"iterations without a feasible point")
+        raise cp.error.SolverError(
+            f"IPM stopped ({res.status}) after {res.iterations} iterations without a feasible "
+            f"point (relative LMI residual {res.residuals[1]:.2g}): the problem is probably "
+            f"infeasible at these margins, or at the edge of feasibility; a second opinion: "
+            f"SolverOptions(solver='CLARABEL') / --solver CLARABEL (minutes at the paper's size)")
     return status, (None if status == cp.INFEASIBLE else res.y), info
 
 
