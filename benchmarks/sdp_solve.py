@@ -137,6 +137,11 @@ def main() -> int:
     widths, depths = ((8,), ()) if args.quick else ((16, 32, 64, 128), (3, 4))
     repeats = 1 if args.quick else args.repeats
     rows = []
+    out = ROOT / "benchmarks" / "results"
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "sdp_solve_quick" if args.quick else "sdp_solve"
+    command = "python benchmarks/sdp_solve.py" + (" --quick" if args.quick else "")
+    partial = out / f"{stem}.json"  # rewritten after every row: an interrupted run keeps them
 
     def run(name, net, solver, **extra):
         t0 = time.perf_counter()
@@ -144,6 +149,8 @@ def main() -> int:
         result = measure(net, IPM if solver == "IPM" else CLARABEL,
                          (min(repeats, 2) if big else repeats) if solver == "IPM" else 1)
         rows.append({"network": name, "solver": solver, "result": result, **extra})
+        partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": rows,
+                                       "complete": False}, indent=1, default=float))
         print(f"{name} {solver}: {result['cold']['status']} cold {result['cold']['total_s']:.2f} s"
               f" warm {result['warm_median'].get('total_s', float('nan')):.2f} s"
               f" ({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -165,13 +172,8 @@ def main() -> int:
                  if r.get("sweep") == "width" and r["width"] == 32 and r["solver"] == "IPM"]
     text = table([r for r in rows if not (r.get("sweep") == "depth" and r["depth"] == 2)])
     print(text)
-    out = ROOT / "benchmarks" / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    stem = "sdp_solve_quick" if args.quick else "sdp_solve"
-    command = "python benchmarks/sdp_solve.py" + (" --quick" if args.quick else "")
-    (out / f"{stem}.json").write_text(json.dumps(
-        {"command": command, "settings": SETTINGS, "rows": rows, "table": text}, indent=1,
-        default=float))
+    partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": rows,
+                                   "table": text, "complete": True}, indent=1, default=float))
     plot(rows, out / f"{stem}.png")
     print(f"wrote {out / f'{stem}.json'} and {out / f'{stem}.png'}")
     return 0
