@@ -101,9 +101,55 @@ def _add_simulate(sub) -> None:
                         "or $JAXVERIFY_WEIGHTS)")
     p.add_argument("--converge-tol", type=float, default=1e-3,
                    help="a run has converged if ||x(steps)|| <= this")
+    p.add_argument("--certificate", default=None, metavar="CERT.json",
+                   help="take the scheme, Xi1, Xi2, eps1, eps2, mu, g, s_max, umax and the IQC "
+                        "filter from a `jaxverify certify` certificate (overrides those flags)")
     p.add_argument("--json", default=None, help="write the runs as JSON here")
     p.add_argument("--plot", default=None, help="write a figure of the runs here (.png)")
     p.set_defaults(handler=run_simulate)
+
+
+_CERT_SCHEMES = {"event_triggered": "etc", "self_triggered": "stc", "time_triggered": "periodic",
+                 "etc": "etc", "stc": "stc", "periodic": "periodic"}
+
+
+def _matrix_arg(value) -> str:
+    return ";".join(",".join(repr(float(v)) for v in row) for row in np.asarray(value, float))
+
+
+def apply_certificate(args) -> None:
+    """Overrides ``args`` of ``simulate`` with the trigger settings of ``args.certificate``."""
+    from jaxverify.certificates import Certificate
+
+    try:
+        cert = Certificate.from_json_dict(json.loads(Path(args.certificate).read_text()))
+    except (OSError, ValueError) as exc:
+        raise CLIError("--certificate", f"cannot read {args.certificate} as JSON: {exc}") from None
+    except JaxVerifyError as exc:
+        raise CLIError("--certificate", str(exc)) from None
+    st = cert.settings
+    scheme = _CERT_SCHEMES.get(cert.scheme)
+    if scheme is None:
+        raise CLIError("--certificate", f"expected a certificate of scheme {sorted(_CERT_SCHEMES)}, "
+                                        f"got {cert.scheme!r}")
+    args.scheme = scheme
+    if scheme != "periodic":
+        xi1, xi2 = cert.variables.get("Xi1"), cert.variables.get("Xi2")
+        if xi1 is None or xi2 is None:
+            raise CLIError("--certificate", f"{args.certificate} has no Xi1, Xi2 (status "
+                                            f"{cert.status.value})")
+        args.xi1, args.xi2 = _matrix_arg(xi1), _matrix_arg(xi2)
+        args.eps1, args.eps2 = float(st["eps1"]), float(st["eps2"])
+    if scheme == "etc":
+        args.mu, args.g = float(st.get("mu", args.mu)), float(st.get("g", args.g))
+    if scheme == "stc":
+        args.s_max = int(st.get("s_max", args.s_max))
+    args.umax = float(st["u_max"]) if st.get("u_max") else 0.0
+    iqcs = st.get("iqc") or []
+    paper_filter = any(b.get("filter") == "sector" and b.get("name") == "off_by_one" for b in iqcs)
+    args.profile = "paper" if paper_filter else "sound"
+    if args.weights is None and st.get("weights"):
+        args.weights = st["weights"]
 
 
 def _load_network(weights: str | None, u_max: float | None):
@@ -128,6 +174,8 @@ def run_simulate(args) -> int:
 
     from jaxverify import simulate, systems, triggers
 
+    if args.certificate:
+        apply_certificate(args)
     if args.steps < 1:
         raise CLIError("--steps", f"expected an integer >= 1, got {args.steps}")
     if args.s_max < 1:

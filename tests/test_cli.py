@@ -94,3 +94,32 @@ def test_compilation_cache_goes_where_the_environment_says(monkeypatch, tmp_path
     monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path))
     cli._enable_compilation_cache()
     assert jax.config.jax_compilation_cache_dir == str(tmp_path)
+
+
+def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_dir, capsys):
+    import numpy as np
+
+    from jaxverify.certificates import Certificate
+
+    xi1, xi2 = np.array([[2.0, 0.1], [0.1, 1.0]]), np.array([[3.0, 0.0], [0.0, 0.5]])
+    settings = {"eps1": 0.01, "eps2": 0.02, "mu": 0.1, "g": 100.0, "u_max": 0.7,
+                "weights": str(paper_weights_dir), "iqc": [{"name": "off_by_one", "filter": "sector"}]}
+    cert = Certificate(scheme="event_triggered", profile="paper", status="verified",
+                       variables={"P": np.eye(3), "Xi1": xi1, "Xi2": xi2}, settings=settings)
+    path = tmp_path / "cert.json"
+    path.write_text(json.dumps(cert.to_json_dict()))
+    from_cert, by_hand = tmp_path / "a.json", tmp_path / "b.json"
+    assert main(["simulate", "--certificate", str(path), "--vartheta", "3", "--steps", "200",
+                 "--json", str(from_cert)]) == 0
+    assert main(["simulate", "--scheme", "etc", "--vartheta", "3", "--steps", "200", "--eps1", "0.01",
+                 "--eps2", "0.02", "--mu", "0.1", "--g", "100", "--xi1", "2,0.1;0.1,1",
+                 "--xi2", "3,0;0,0.5", "--umax", "0.7", "--profile", "paper",
+                 "--json", str(by_hand)]) == 0
+    a, b = json.loads(from_cert.read_text())[0], json.loads(by_hand.read_text())[0]
+    assert a["settings"]["Xi1"] == xi1.tolist() and a["settings"]["eps2"] == 0.02
+    assert a["settings"]["profile"] == "paper" and a["settings"]["umax"] == 0.7
+    assert a["transmission_steps"] == b["transmission_steps"] and a["x_final"] == b["x_final"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["simulate", "--certificate", str(bad)]) == 2
+    assert "--certificate" in capsys.readouterr().err
