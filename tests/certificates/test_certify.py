@@ -271,3 +271,37 @@ def test_omega_bound_unknown_nonlinearity_is_a_reason(lqr_net):
     prob = build_event_triggered(loop, lqr_net, delta_rho=DELTA_RHO, **ETC)
     text = "\n".join(prob.unsound_reasons)
     assert asm.GAP_INTERSAMPLE in text and "not checked" in text
+
+
+def _variant(net, output_scale):
+    """``net`` with its output layer scaled: -1 flips the sign (u = +K x destabilises), 0 gives
+    the zero controller (the open-loop pendulum, unstable)."""
+    from jaxverify.network import network_from_weights
+
+    weights = [np.asarray(w) for w in net.weights]
+    weights[-1] = output_scale * weights[-1]
+    return network_from_weights(weights, u_max=net.u_max)
+
+
+def _certify_kind(kind, loop, net):
+    from jaxverify.certificates.self_triggered import certify_self_triggered
+
+    if kind == "time_triggered":
+        return certify_time_triggered(loop, net, delta_rho=DELTA_RHO, options=FAST)
+    if kind == "event_triggered":
+        return certify_event_triggered(loop, net, delta_rho=DELTA_RHO, options=FAST, **ETC)
+    return certify_self_triggered(loop, net, delta_rho=DELTA_RHO, eps1=0.8, eps2=0.6, s_max=3,
+                                  options=FAST)
+
+
+@pytest.mark.parametrize("kind", ["time_triggered", "event_triggered", "self_triggered"])
+@pytest.mark.parametrize("output_scale", [-1.0, 0.0], ids=["sign_flipped", "zero_controller"])
+def test_negative_control_destabilising_networks_are_not_certified(lqr_net, kind, output_scale):
+    """Issue 4's negative controls for every sound certificate kind: the network with its
+    output sign flipped, and the zero controller on the open-loop unstable pendulum. The same
+    call on the unmodified network verifies (so the control tests the loop, not the set-up)."""
+    with jax.enable_x64(True):
+        loop = pendulum(profile="sound", with_sector=True)
+        assert _certify_kind(kind, loop, lqr_net).verified
+        cert = _certify_kind(kind, loop, _variant(lqr_net, output_scale))
+    assert not cert.verified, f"NEGATIVE CONTROL CERTIFIED by {kind}: {cert.status}"
