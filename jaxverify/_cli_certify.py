@@ -102,6 +102,8 @@ def run(args) -> int:
         raise CLIError("--search-delta-rho", "expected either --grid or --search-delta-rho, "
                                              "not both")
     fn, accepted = _certify_function(args)
+    if args.xi_ratio is not None and "xi_ratio" not in accepted:
+        raise CLIError("--xi-ratio", f"only for --scheme stc (Theorem 2), got --scheme {args.scheme}")
     eps1 = args.eps1 if args.eps1 is not None else DEFAULT_EPS[args.scheme][0]
     eps2 = args.eps2 if args.eps2 is not None else DEFAULT_EPS[args.scheme][1]
     fallback = None if args.fallback.lower() == "none" else args.fallback
@@ -124,7 +126,7 @@ def run(args) -> int:
             "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
             "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
             "profile": args.profile, "objective": args.objective, "options": options,
-            "saturation": args.saturation}
+            "saturation": args.saturation, "xi_ratio": args.xi_ratio}
     with jax.enable_x64(True):
         net, weights_path = _load_network(args.weights, u_max)
         loop = pendulum(profile=args.profile, with_sector=args.with_sector)

@@ -259,9 +259,10 @@ def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict
                                   and np.linalg.norm(x_final) <= args.converge_tol),
                 "settings": settings,
             }
-            label = f"vartheta={vartheta}" if vartheta else f"x0={tuple(x0s[ix])}"
+            x0_text = "(" + ", ".join(f"{float(v):g}" for v in x0s[ix]) + ")"
+            label = f"vartheta={vartheta}" if vartheta else f"x0={x0_text}"
             if varthetas and len(x0s) > 1:
-                label += f", x0={tuple(x0s[ix])}"
+                label += f", x0={x0_text}"
             runs.append({"record": record, "label": label, "eta": eta[iv, ix]})
     return runs
 
@@ -306,6 +307,9 @@ def _add_certify(sub) -> None:
     p.add_argument("--mu", type=float, default=0.05, help="mu of (as3) (etc)")
     p.add_argument("--g", type=float, default=500.0, help="g of (asl) (etc)")
     p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (stc)")
+    p.add_argument("--xi-ratio", type=float, default=None,
+                   help="stc: impose Xi1 >= C Xi2 (without it the trace objective tends to make "
+                        "the trigger fire at every step)")
     p.add_argument("--objective", choices=("trace", "logdet"), default="trace",
                    help="min trace(P1), or max volume by majorization-minimization")
     p.add_argument("--with-sector", action="store_true",

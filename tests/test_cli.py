@@ -123,3 +123,8 @@ def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_d
     bad.write_text("{}")
     assert main(["simulate", "--certificate", str(bad)]) == 2
     assert "--certificate" in capsys.readouterr().err
+
+
+def test_certify_xi_ratio_is_for_the_self_trigger_only(capsys):
+    assert main(["certify", "--scheme", "etc", "--xi-ratio", "1"]) == EXIT_USAGE
+    assert "--xi-ratio" in capsys.readouterr().err
