@@ -13,7 +13,7 @@ import importlib.util
 import json
 from pathlib import Path
 
-from jaxverify.cli import CLIError, _load_network
+from jaxverify.cli import CLIError, _load_network, filter_profile
 from jaxverify.errors import JaxVerifyError
 
 
@@ -48,11 +48,9 @@ def add_parser(sub) -> None:
 def _loop_from_settings(settings: dict):
     from jaxverify.systems import pendulum
 
-    iqcs = settings.get("iqc") or []
-    paper_filter = any(b.get("filter") == "sector" and b.get("name") == "off_by_one" for b in iqcs)
-    with_sector = any(b.get("name") == "sector" for b in iqcs)
+    with_sector = any(b.get("name") == "sector" for b in settings.get("iqc") or [])
     phi = settings.get("phi") or 0.73
-    return pendulum(phi=phi, profile="paper" if paper_filter else "sound", with_sector=with_sector)
+    return pendulum(phi=phi, profile=filter_profile(settings), with_sector=with_sector)
 
 
 def run(args) -> int:

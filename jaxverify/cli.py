@@ -117,6 +117,12 @@ def _matrix_arg(value) -> str:
     return ";".join(",".join(repr(float(v)) for v in row) for row in np.asarray(value, float))
 
 
+def filter_profile(settings: dict) -> str:
+    """``"paper"`` if a certificate's settings record the sector-valued off-by-one filter."""
+    return "paper" if any(b.get("filter") == "sector" and b.get("name") == "off_by_one"
+                          for b in settings.get("iqc") or []) else "sound"
+
+
 def apply_certificate(args) -> None:
     """Overrides ``args`` of ``simulate`` with the trigger settings of ``args.certificate``."""
     from jaxverify.certificates import Certificate
@@ -145,9 +151,7 @@ def apply_certificate(args) -> None:
     if scheme == "stc":
         args.s_max = int(st.get("s_max", args.s_max))
     args.umax = float(st["u_max"]) if st.get("u_max") else 0.0
-    iqcs = st.get("iqc") or []
-    paper_filter = any(b.get("filter") == "sector" and b.get("name") == "off_by_one" for b in iqcs)
-    args.profile = "paper" if paper_filter else "sound"
+    args.profile = filter_profile(st)
     if args.weights is None and st.get("weights"):
         args.weights = st["weights"]
 

@@ -34,7 +34,6 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-VERBOSE = False
 RANK_RTOL = 1e-12
 REFINE_STEPS = 3
 EIG_RTOL = 1e-13
@@ -369,10 +368,6 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
         rel_d = np.sqrt(sum(np.sum(r ** 2) for r in rds) + np.sum(rdl ** 2)) / norm_f
         rel_gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
         compl = nu * mu / (1.0 + abs(pobj))
-        if VERBOSE:
-            ray = np.linalg.norm(cs - rp) / dobj if dobj > 0 else np.inf
-            print(f"{it:3d} pobj {pobj:+.8e} dobj {dobj:+.8e} gap {rel_gap:.1e} rp {rel_p:.1e} "
-                  f"rd {rel_d:.1e} mu {mu:.1e} ray {ray:.1e}")
         if rel_d <= options.tol_feas:
             y_feas = y.copy()
             prev.append(pobj)
@@ -429,8 +424,6 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
         except np.linalg.LinAlgError:
             status = "stalled"
             break
-        if VERBOSE:
-            print(f"     sigma {sigma:.2e} ap {ap:.3f} ad {ad:.3f}")
         Xs, Ss = Xn, Sn
         x, y, s = x + ap * dx, y + ad * dy, s + ad * ds
         if max(ap, ad) < 1e-8:
