@@ -22,12 +22,12 @@ import numpy as np
 
 from jaxverify.bounds import Interval, network_sectors
 from jaxverify.certificates._sdp import (
-    available_solvers,
     LMI,
     SolverOptions,
     VariableSpec,
     full,
     nonneg_vector,
+    require_solvers,
     symmetric,
 )
 from jaxverify.certificates._theorem1_blocks import PROFILES, Theorem1Structure
@@ -38,7 +38,7 @@ from jaxverify.certificates._validity import (  # noqa: F401  (re-exported)
     omega_bound,
     validity_lmis,
 )
-from jaxverify.errors import SettingError, ShapeError, SolverError, UnsoundSettingError
+from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
 
 OBJECTIVES = ("trace", "logdet")
 SATURATION_MODES = ("model", "ignore")
@@ -78,6 +78,21 @@ def check_real(name: str, value: Any, *, lo: float | None = None, hi: float | No
     return value
 
 
+def xi_ratio_lmis(xi_ratio: Any) -> list[LMI]:
+    """``[Xi_1 - xi_ratio Xi_2 >= 0]`` (nonstrict, named ``xi_ratio``), or ``[]`` for None.
+
+    Not part of Theorems 1 and 2: an extra constraint on the trigger matrices, so a
+    certificate with it is as sound as one without. The trace objective leaves Xi free, and
+    both (ma1) and (ma2) gain from a large Xi_2 and a small Xi_1, so without it the solver
+    returns a trigger whose ``beta`` (as2) / ``S`` (st3) is negative as soon as the error is
+    not zero: a transmission at every check. ``xi_ratio = 1`` weights the error no more than
+    the state."""
+    if xi_ratio is None:
+        return []
+    c = check_real("xi_ratio", xi_ratio, lo=0.0, strict_lo=True)
+    return [LMI("xi_ratio", lambda v: v["Xi1"] - c * v["Xi2"], False, ">=0")]
+
+
 def check_vartheta(name: str, value: Any) -> int:
     """An integer sampling interval ``>= 1`` (Section 3.1: ``vartheta in N_{>=1}``)."""
     v = check_real(name, value, lo=1.0)
@@ -103,10 +118,7 @@ def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: s
     dr = check_real("delta_rho", delta_rho, lo=0.0, strict_lo=True)
     ds = None if delta_sigma is None else check_real("delta_sigma", delta_sigma, lo=0.0,
                                                      strict_lo=True)
-    available = available_solvers()
-    for name in (options.solver, options.fallback):
-        if name is not None and name not in available:
-            raise SolverError(f"expected solver in {available}, got {name!r}")
+    require_solvers(options)
     return dr, ds
 
 

@@ -11,11 +11,13 @@ complement ``M_ij = sum_b tr(A_bi X_b A_bj S_b^-1) + (G^T diag(x/s) G)_ij`` per 
 
 Cost. Clarabel (and every solver that works in the primal cone) factorises a dense block of
 size ``k(k+1)/2`` per PSD cone; here the linear algebra is ``k x k`` and ``m x m``. Forming M is
-the bulk. For a variable whose coefficient matrix is dense (``P``, ``gamma`` ...), ``X A_i S^-1``
-is formed (``2 k^3`` flops). A variable whose coefficient matrix is ``e_p y^T + y e_p^T`` (a
-*pivot* form, found by a greedy vertex cover of its sparsity pattern) costs ``O(k)``: the free
-matrices ``N_1, N_2`` of Theorem 1, most of the variables, are of this form, and their part
-of M comes from four ``K x K`` products (:func:`_lowrank_schur`).
+the bulk. A variable whose coefficient matrix is ``e_p y^T + y e_p^T`` (a *pivot* form) costs
+``O(k)``: the free matrices ``N_1, N_2`` of Theorem 1, most of the variables, are of this form,
+and their part of M is a few ``K x K`` gathers and products (:func:`_single_schur`). The
+other variables of a large block enter through their eigen-decomposition, those of the small
+blocks (region, range) densely, stacked by size. M and its Cholesky factor are one
+jit-compiled XLA computation per problem layout (float64), in which XLA fuses the gathers and
+products; the rest of an iteration (search direction, step length) is NumPy / LAPACK.
 
 The iterate ``S`` is kept strictly positive definite; once a full dual step is taken the
 residual ``F_b0 + mat(A_b y) - S_b`` is zero (to round-off) and every later ``y`` is strictly
@@ -28,22 +30,27 @@ against ``-sum <F_b0, X_b> - h^T x > 0`` certifies that no ``y`` satisfies the c
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
 RANK_RTOL = 1e-12
+"""Relative tolerance (on the Gram matrix, i.e. squared) of the dependent-column test."""
 REFINE_STEPS = 3
+"""Iterative-refinement steps of each Schur-complement solve."""
 EIG_RTOL = 1e-13
 """Eigenvalues below this (relative) are dropped from a variable's eigen-decomposition."""
 SMALL_BLOCK = 16
 """Blocks up to this size are stacked by size and handled densely, in batch."""
-"""Relative tolerance (on the Gram matrix, i.e. squared) of the dependent-column test."""
 MAX_PIVOTS = 1
-"""A variable whose sparsity pattern in a block has a vertex cover of at most this many
-indices is handled in pivot form; otherwise its coefficient matrix is used densely."""
+"""A variable whose sparsity pattern in a block has a vertex cover of this many indices is
+handled in pivot form, otherwise by its eigen-decomposition (:func:`_single_schur` assumes
+one pivot term per variable)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,32 +106,27 @@ class _Group:
     pivots: np.ndarray  # (K,) pivot row of each pivot term (g == 1 only)
     Y: np.ndarray  # (k, U) the distinct vectors y (N_i's entries in one row share theirs)
     y_index: np.ndarray  # (K,) which of them each pivot term has
-    piv_vars: np.ndarray  # variables in pivot form, increasing; their terms are contiguous
-    piv_starts: np.ndarray  # first term of each
+    piv_vars: np.ndarray  # the variable of each pivot term (one term each: MAX_PIVOTS)
     V: np.ndarray  # (k, R) eigenvectors of the other variables' matrices (g == 1 only)
     eig_lam: np.ndarray  # (R,) their eigenvalues
     eig_vars: np.ndarray  # variables in eigen form, increasing; their terms are contiguous
     eig_starts: np.ndarray
 
 
-def _pivot_form(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, k: int):
-    """``A = sum_t e_p_t y_t^T + y_t e_p_t^T`` with at most MAX_PIVOTS terms, or None."""
-    entries = {(int(r), int(c)): float(v) for r, c, v in zip(rows, cols, vals)}
-    pivots, out = [], []
-    while entries:
-        if len(pivots) == MAX_PIVOTS:
-            return None
-        counts = np.bincount([r for r, _ in entries], minlength=k)
-        p = int(np.argmax(counts))
-        y = np.zeros(k)
-        for (r, c), v in list(entries.items()):
-            if r == p or c == p:
-                q = c if r == p else r
-                y[q] = v / 2.0 if q == p else v
-                entries.pop((r, c))
-        pivots.append(p)
-        out.append(y)
-    return pivots, out
+def _pivot_forms(A: sp.csc_matrix, k: int):
+    """Which columns of A (``k*k`` rows) are ``mat(A_j) = e_p y^T + y e_p^T``: a mask, and
+    each column's pivot ``p`` (the most frequent row index, the lowest on ties) and ``y``."""
+    coo = A.tocoo()
+    j, r, c = coo.col, coo.row // k, coo.row % k
+    counts = np.zeros((A.shape[1], k))
+    np.add.at(counts, (j, r), 1.0)
+    p = np.argmax(counts, axis=1)
+    off = (r != p[j]) & (c != p[j])  # an entry the pivot does not cover
+    ok = np.bincount(j[off], minlength=A.shape[1]) == 0
+    Y = np.zeros((A.shape[1], k))
+    row = r == p[j]  # the entries (p, q) give y_q (the diagonal one counts twice)
+    Y[j[row], c[row]] = np.where(c[row] == p[j[row]], 0.5, 1.0) * coo.data[row]
+    return ok, p, Y
 
 
 def _independent_columns(mats, c: np.ndarray, dscale: np.ndarray) -> np.ndarray:
@@ -150,19 +152,19 @@ def _make_group(f0s, As) -> _Group:
     the other variables by their eigen-decomposition ``A_j = sum_t lam_t v_t v_t^T``."""
     g, k = len(f0s), f0s[0].shape[0]
     A = sp.vstack([sp.csc_matrix(a) for a in As]).tocsc()
-    cols = np.unique(A.nonzero()[1])
-    dense, piv, ys, own, vs, lams, lam_own = [], [], [], [], [], [], []
-    for j in cols:
-        if g > 1:
-            dense.append(j)
-            continue
+    A.eliminate_zeros()
+    used = np.diff(A.indptr) > 0
+    none = np.zeros(0, dtype=np.int64)
+    if g > 1:
+        dense, own, eig_cols, piv, ys = np.flatnonzero(used), none, none, none, None
+    else:
+        pivot, p_all, Y_all = _pivot_forms(A, k)
+        own, eig_cols, dense = np.flatnonzero(pivot & used), np.flatnonzero(used & ~pivot), none
+        piv, ys = p_all[own], Y_all[own]
+    vs, lams, lam_own = [], [], []
+    for j in eig_cols:
         lo, hi = A.indptr[j], A.indptr[j + 1]
         idx, vals = A.indices[lo:hi], A.data[lo:hi]
-        form = _pivot_form(idx // k, idx % k, vals, k)
-        if form is not None:
-            for p, y in zip(*form):
-                piv.append(p), ys.append(y), own.append(j)
-            continue
         sup = np.unique(idx // k)
         sub = np.zeros((k, k))
         sub[idx // k, idx % k] = vals
@@ -173,16 +175,14 @@ def _make_group(f0s, As) -> _Group:
             v = np.zeros(k)
             v[sup] = vec[:, t]
             vs.append(v), lams.append(lam[t]), lam_own.append(j)
-    dense = np.asarray(dense, dtype=np.int64)
     A_dense = A[:, dense].toarray().T.reshape(len(dense), g, k, k)
-    K, R = len(piv), len(vs)
-    piv_vars, piv_starts = np.unique(np.asarray(own, dtype=np.int64), return_index=True)
+    K, R = own.size, len(vs)
     eig_vars, eig_starts = np.unique(np.asarray(lam_own, dtype=np.int64), return_index=True)
-    Y, y_index = (np.unique(np.array(ys), axis=0, return_inverse=True) if K
+    Y, y_index = (np.unique(ys, axis=0, return_inverse=True) if K
                   else (np.zeros((0, k)), np.zeros(0, dtype=np.int64)))
     V = np.array(vs).T if R else np.zeros((k, 0))
     return _Group(np.stack(f0s), sp.csr_matrix(A), dense, A_dense,
-                  np.asarray(piv, dtype=np.int64), Y.T, y_index.reshape(-1), piv_vars, piv_starts, V,
+                  piv, Y.T, y_index.reshape(-1), own, V,
                   np.asarray(lams), eig_vars, eig_starts)
 
 
@@ -200,57 +200,69 @@ def _groups(blocks) -> list[_Group]:
     return out
 
 
-def _segment_sum(T: np.ndarray, rows: np.ndarray | None, cols: np.ndarray | None) -> np.ndarray:
-    """Sums of T over contiguous row / column segments (terms -> variables); None: one term
-    per variable along that axis."""
-    if rows is not None and T.shape[0]:
-        T = np.add.reduceat(T, rows, axis=0)
-    if cols is not None and T.shape[1]:
-        T = np.add.reduceat(T, cols, axis=1)
-    return T
+def _eig_sum(T: jax.Array, seg: jax.Array, n: int) -> jax.Array:
+    """Sums the columns of T over eigen terms of the same variable (terms -> variables)."""
+    return T if n == T.shape[1] else jax.ops.segment_sum(T.T, seg, n).T
 
 
-def _single_schur(gr: _Group, X: np.ndarray, Z: np.ndarray, M: np.ndarray) -> None:
-    """Adds (up to symmetrisation: the caller takes ``(M + M^T) / 2``) M of one large block from its pivot terms ``e_p y^T + y e_p^T`` and eigen terms
-    ``lam v v^T``, using ``tr(a b^T X c d^T Z) = (b^T X c)(d^T Z a)``."""
-    P, Y, V, lam = gr.pivots, gr.Y, gr.V, gr.eig_lam
-    pv, ps, ev, es = gr.piv_vars, gr.piv_starts, gr.eig_vars, gr.eig_starts
+def _single_schur(t: dict, X: jax.Array, Z: jax.Array, M: jax.Array) -> jax.Array:
+    """M plus (up to symmetrisation: the caller takes ``(M + M^T) / 2``) the part of one large
+    block, from its pivot terms ``e_p y^T + y e_p^T`` (one per variable, MAX_PIVOTS) and eigen
+    terms ``lam v v^T``, using ``tr(a b^T X c d^T Z) = (b^T X c)(d^T Z a)``."""
+    P, j, Y, V, lam = t["pivots"], t["y_index"], t["Y"], t["V"], t["eig_lam"]
+    pv, ev, es = t["piv_vars"], t["eig_vars"], t["eig_seg"]
     XV, ZV = X @ V, Z @ V
-    E = (V.T @ XV) * (V.T @ ZV) * lam[:, None] * lam[None, :]  # (v_t^T X v_u)(v_u^T Z v_t)
-    es = None if ev.size == lam.size else es
-    M[np.ix_(ev, ev)] += _segment_sum(E, es, es)
+    if ev.size:
+        E = (V.T @ XV) * (V.T @ ZV) * lam[:, None] * lam[None, :]  # (v_t^T X v_u)(v_u^T Z v_t)
+        M = M.at[ev[:, None], ev[None, :]].add(_eig_sum(_eig_sum(E, es, ev.size).T, es, ev.size))
     if not P.size:
-        return
-    j = gr.y_index  # Y[:, j] is the y of each pivot term
-    XY, ZY = X @ Y, Z @ Y  # (k, U)
-    XYp, ZYp = XY[P][:, j], ZY[P][:, j]  # [k', l] = (X y_l)[p_k']
-    YXY, YZY = (Y.T @ XY)[np.ix_(j, j)], (Y.T @ ZY)[np.ix_(j, j)]
+        return M
+    XY, ZY = X @ Y, Z @ Y  # (k, U): Y[:, j] is the y of each pivot term
     # The four terms are W^T + YXY Z_PP + X_PP YZY^T + W with W = XYp * ZYp^T; the caller
-    # symmetrises M, so W^T + W may be written 2 W.
-    T = XYp * ZYp.T
-    T *= 2.0
-    T += YXY * Z[np.ix_(P, P)]
-    T += X[np.ix_(P, P)] * YZY.T
-    ps = None if pv.size == P.size else ps
-    M[np.ix_(pv, pv)] += _segment_sum(T, ps, ps)
-    if V.shape[1]:
+    # symmetrises M, so W^T + W may be written 2 W. XLA fuses the gathers and products.
+    T = (2.0 * XY[P][:, j] * ZY[P][:, j].T + (Y.T @ XY)[j][:, j] * Z[P][:, P]
+         + X[P][:, P] * (Y.T @ ZY)[j][:, j].T)
+    M = M.at[pv[:, None], pv[None, :]].add(T)
+    if ev.size:
         C = ((Y.T @ XV)[j] * ZV[P] + XV[P] * (Y.T @ ZV)[j]) * lam[None, :]  # pivot x eigen
-        M[np.ix_(pv, ev)] += 2.0 * _segment_sum(C, ps, es)
+        M = M.at[pv[:, None], ev[None, :]].add(2.0 * _eig_sum(C, es, ev.size))
+    return M
 
 
-def _schur(groups, Xs, Zs, G, lp_w, m) -> np.ndarray:
-    """The Schur complement M (m x m) of the HKM direction."""
-    M = np.zeros((m, m))
-    for gr, X, Z in zip(groups, Xs, Zs):
-        D = gr.dense
+@functools.partial(jax.jit, static_argnames=("m",))
+def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> jax.Array:
+    M = jnp.zeros((m, m), dtype=G.dtype)
+    for t, X, Z in zip(terms, Xs, Zs):
+        D, A = t["dense"], t["A_dense"]
         if D.size:
-            XAZ = X[None] @ gr.A_dense @ Z[None]  # (|D|, g, k, k)
-            M[np.ix_(D, D)] += gr.A_dense.reshape(D.size, -1) @ XAZ.reshape(D.size, -1).T
-        if gr.pivots.size or gr.V.shape[1]:
-            _single_schur(gr, X[0], Z[0], M)
-    if G is not None:
-        M += (G.T @ sp.diags(lp_w) @ G).toarray()
-    return 0.5 * (M + M.T)
+            XAZ = X[None] @ A @ Z[None]  # (|D|, g, k, k)
+            M = M.at[D[:, None], D[None, :]].add(A.reshape(D.size, -1)
+                                                 @ XAZ.reshape(D.size, -1).T)
+        if t["pivots"].size or t["V"].shape[1]:
+            M = _single_schur(t, X[0], Z[0], M)
+    M = M + G.T @ (lp_w[:, None] * G)
+    M = 0.5 * (M + M.T)
+    return M, jnp.linalg.cholesky(M)
+
+
+def _schur(terms, Xs, Zs, G: np.ndarray, lp_w: np.ndarray, m: int):
+    """The Schur complement M (m x m) of the HKM direction and its Cholesky factor;
+    ``terms`` from :func:`_terms`, G dense ``(n_lp, m)``. One jit-compiled XLA computation per
+    problem layout, in float64."""
+    with jax.enable_x64(True):
+        M, L = _schur_jit(terms, Xs, Zs, G, lp_w, m)
+        return np.array(M), np.array(L)
+
+
+def _terms(gr: _Group) -> dict:
+    """The arrays of a group that :func:`_schur` uses (segment ids instead of starts)."""
+    eig_seg = np.repeat(np.arange(gr.eig_starts.size), np.diff(np.r_[gr.eig_starts,
+                                                                      gr.eig_lam.size]))
+    with jax.enable_x64(True):
+        return {k: jnp.asarray(v) for k, v in dict(
+            dense=gr.dense, A_dense=gr.A_dense, pivots=gr.pivots, y_index=gr.y_index, Y=gr.Y,
+            piv_vars=gr.piv_vars, V=gr.V, eig_lam=gr.eig_lam, eig_vars=gr.eig_vars,
+            eig_seg=eig_seg).items()}
 
 
 def _max_step(X: np.ndarray, dX: np.ndarray) -> float:
@@ -281,9 +293,13 @@ def _max_step_lp(x: np.ndarray, dx: np.ndarray) -> float:
     return float(np.min(-x[neg] / dx[neg])) if np.any(neg) else np.inf
 
 
-def _factor(M: np.ndarray):
+def _factor(M: np.ndarray, L: np.ndarray):
+    """``cho_factor``-style ``(L, lower)``: L if it is finite (the Cholesky factorisation
+    succeeded), else the factor of ``M`` with the smallest diagonal regularisation that works."""
+    if np.all(np.isfinite(L)):
+        return L, True
     scale = max(float(np.max(np.abs(np.diag(M)))), 1e-300)
-    for reg in (0.0, 1e-14, 1e-12, 1e-10, 1e-8):
+    for reg in (1e-14, 1e-12, 1e-10, 1e-8):
         try:
             return sla.cho_factor(M + reg * scale * np.eye(M.shape[0]), lower=True,
                                   check_finite=False)
@@ -337,6 +353,8 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
     m = keep.size
     cs = cs / max(1.0, float(np.max(np.abs(cs)))) if m else cs
     n_lp = 0 if G is None else G.shape[0]
+    terms = [_terms(gr) for gr in groups]
+    G_dense = np.zeros((0, m)) if G is None else G.toarray()
     nu = sum(gr.f0.shape[0] * gr.f0.shape[1] for gr in groups) + n_lp
     norm_c = 1.0 + np.linalg.norm(cs)
     norm_f = 1.0 + np.sqrt(sum(np.sum(gr.f0 ** 2) for gr in groups) + np.sum(h ** 2))
@@ -387,9 +405,9 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
             break
         try:
             Zs = [np.linalg.inv(S) for S in Ss]
-            lp_w = x / s if n_lp else None
-            M = _schur(groups, Xs, Zs, G, lp_w, m)
-            factor = _factor(M)
+            lp_w = x / s if n_lp else np.zeros(0)
+            M, L = _schur(terms, Xs, Zs, G_dense, lp_w, m)
+            factor = _factor(M, L)
 
             def direction(sigma, corr):
                 Rts = [sigma * mu * Z - X for X, Z in zip(Xs, Zs)]

@@ -34,9 +34,8 @@ import functools
 import time
 import types
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cvxpy as cp
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,6 +43,9 @@ import scipy.sparse as sp
 
 from jaxverify.certificates._result import PointCheck, SolveResult, Status
 from jaxverify.errors import SettingError, ShapeError, SolverError
+
+if TYPE_CHECKING:  # cvxpy is imported where it is used: it takes a second to import
+    import cvxpy as cp
 
 AFFINE_RTOL = 1e-8
 """Relative tolerance of the affinity test of a compiled function at random probe points."""
@@ -475,6 +477,8 @@ class SolverOptions:
 def build_cvxpy(compiled: CompiledProblem,
                 options: SolverOptions) -> tuple[cp.Problem, cp.Variable]:
     """cvxpy problem in the flat variable ``d``: one sparse affine PSD constraint per LMI."""
+    import cvxpy as cp
+
     spec = compiled.spec
     d = cp.Variable(spec.size, name="d")
     cons = []
@@ -551,7 +555,21 @@ BUILTIN_SOLVERS = ("IPM",)
 
 def available_solvers() -> list[str]:
     """Solver names accepted by :class:`SolverOptions`: ``IPM`` and cvxpy's installed ones."""
+    import cvxpy as cp
+
     return [*BUILTIN_SOLVERS, *cp.installed_solvers()]
+
+
+def require_solvers(options: SolverOptions) -> None:
+    """Raises SolverError unless ``options.solver`` and ``options.fallback`` are available
+    (cvxpy is imported only for a solver that is not built in)."""
+    for name in (options.solver, options.fallback):
+        if name is not None and name not in BUILTIN_SOLVERS and name not in available_solvers():
+            raise SolverError(f"expected a solver in {available_solvers()}, got {name!r}")
+
+
+class _SolverFailed(Exception):
+    """A solver stopped without an answer (cvxpy's ``SolverError``, or the IPM's stall)."""
 
 
 def _run_ipm(compiled: CompiledProblem, options: SolverOptions):
@@ -569,20 +587,25 @@ def _run_ipm(compiled: CompiledProblem, options: SolverOptions):
     info = {"iterations": res.iterations, "solve_time": res.solve_s, "ipm_status": res.status,
             "relative_gap": res.gap, "complementarity": res.complementarity,
             "residuals": list(res.residuals)}
-    status = {"optimal": cp.OPTIMAL, "feasible": cp.OPTIMAL_INACCURATE,
-              "infeasible": cp.INFEASIBLE}.get(res.status)
+    status = {"optimal": "optimal", "feasible": "optimal_inaccurate",
+              "infeasible": "infeasible"}.get(res.status)  # cvxpy's status names
     if status is None:
-        raise cp.error.SolverError(
+        raise _SolverFailed(
             f"IPM stopped ({res.status}) after {res.iterations} iterations without a feasible "
             f"point (relative LMI residual {res.residuals[1]:.2g}): the problem is probably "
             f"infeasible at these margins, or at the edge of feasibility; a second opinion: "
             f"SolverOptions(solver='CLARABEL') / --solver CLARABEL (minutes at the paper's size)")
-    return status, (None if status == cp.INFEASIBLE else res.y), info
+    return status, (None if status == "infeasible" else res.y), info
 
 
 def _run_cvxpy(compiled: CompiledProblem, name: str, options: SolverOptions):
+    import cvxpy as cp
+
     problem, d = build_cvxpy(compiled, options)
-    problem.solve(solver=name, **options.kwargs_for(name))
+    try:
+        problem.solve(solver=name, **options.kwargs_for(name))
+    except cp.error.SolverError as exc:
+        raise _SolverFailed(str(exc)) from exc
     stats = problem.solver_stats
     info = {"iterations": getattr(stats, "num_iters", None),
             "solve_time": getattr(stats, "solve_time", None)}
@@ -608,10 +631,7 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
         SolverError: If ``options.solver`` or ``options.fallback`` is not available.
         SettingError, ShapeError: On malformed constraints (see :func:`compile_problem`).
     """
-    available = available_solvers()
-    for name in (options.solver, options.fallback):
-        if name is not None and name not in available:
-            raise SolverError(f"expected a solver in {available}, got {name!r}")
+    require_solvers(options)
     t0 = time.perf_counter()
     compiled = compile_problem(spec, lmis, objective)
     t1 = time.perf_counter()
@@ -622,7 +642,7 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
                                 else _run_cvxpy(compiled, name, options))
             used = name
             break
-        except cp.error.SolverError as exc:
+        except _SolverFailed as exc:
             errors.append(f"{name}: {str(exc).strip() or type(exc).__name__}")
     t2 = time.perf_counter()
     timings = {"build_s": t1 - t0, "solve_s": t2 - t1, "check_s": 0.0}
@@ -635,10 +655,10 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
 
     if used is None:
         return no_point(Status.SOLVER_ERROR, "solver failed: " + info["errors"], _HINT_ERROR)
-    if cvx in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE, "infeasible_or_unbounded"):
+    if cvx in ("infeasible", "infeasible_inaccurate", "infeasible_or_unbounded"):
         return no_point(Status.INFEASIBLE, f"{used} reports {cvx}",
                         "relax the settings (larger margins, smaller region)")
-    if cvx in (cp.UNBOUNDED, cp.UNBOUNDED_INACCURATE):
+    if cvx in ("unbounded", "unbounded_inaccurate"):
         return no_point(Status.SOLVER_ERROR, f"{used} reports {cvx}", "bound the objective")
     if point is None:
         return no_point(Status.SOLVER_INACCURATE, f"{used} returned no point ({cvx})", _HINT_ERROR)
@@ -651,7 +671,7 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
     timings["check_s"] = time.perf_counter() - t2
     status, message, hint = Status.VERIFIED, "", ""
     if not check.ok:
-        status = Status.CHECK_FAILED if cvx == cp.OPTIMAL else Status.SOLVER_INACCURATE
+        status = Status.CHECK_FAILED if cvx == "optimal" else Status.SOLVER_INACCURATE
         message = f"{used} reports {cvx}, but the float64 check fails: " + "; ".join(check.failed)
         hint = _HINT_CHECK
     return SolveResult(status, x, variables, check.lmi_max_eig, check.variable_margins, obj,

@@ -82,12 +82,22 @@ def test_schur_complement_equals_its_definition():
     X, Z = B1 @ B1.T / k + np.eye(k), B2 @ B2.T / k + np.eye(k)
     group = _ipm._make_group([np.eye(k)], [A])
     assert group.pivots.size >= 4 and group.V.shape[1] >= 1  # both fast paths are exercised
-    M = _ipm._schur([group], [X[None]], [Z[None]], None, None, len(cols))
+    m = len(cols)
+    no_lp = (np.zeros((0, m)), np.zeros(0))
+    M, L = _ipm._schur([_ipm._terms(group)], [X[None]], [Z[None]], *no_lp, m)
     ref = np.array([[np.trace(ai @ X @ aj @ Z) for aj in cols] for ai in cols])
     np.testing.assert_allclose(M, _sym(ref), atol=1e-12 * np.max(np.abs(ref)))
+    assert not np.isfinite(L).all()  # the zero column makes M singular: JAX gives NaN ...
+    Lr, _ = _ipm._factor(M, L)  # ... and _factor regularises the diagonal
+    Lr = np.tril(Lr)  # (cho_factor leaves the other triangle unset)
+    np.testing.assert_allclose(Lr @ Lr.T, M, atol=1e-10 * np.max(np.abs(ref)))
     stacked = _ipm._make_group([np.eye(k), 2 * np.eye(k)], [A, 3.0 * A])  # small blocks, batched
-    M2 = _ipm._schur([stacked], [np.stack([X, X])], [np.stack([Z, Z])], None, None, len(cols))
+    M2, _ = _ipm._schur([_ipm._terms(stacked)], [np.stack([X, X])], [np.stack([Z, Z])], *no_lp, m)
     np.testing.assert_allclose(M2, 10.0 * _sym(ref), atol=1e-11 * np.max(np.abs(ref)))
+    G, w = np.random.default_rng(2).standard_normal((3, m)), np.array([1.0, 2.0, 0.5])
+    M3, L3 = _ipm._schur([_ipm._terms(group)], [X[None]], [Z[None]], G, w, m)
+    np.testing.assert_allclose(M3 - M, G.T @ np.diag(w) @ G, atol=1e-12 * np.max(np.abs(ref)))
+    np.testing.assert_allclose(L3 @ L3.T, M3, atol=1e-12 * np.max(np.abs(ref)))
 
 
 def test_dependent_variables_are_dropped_not_fatal():
