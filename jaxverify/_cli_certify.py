@@ -102,8 +102,12 @@ def run(args) -> int:
         raise CLIError("--search-delta-rho", "expected either --grid or --search-delta-rho, "
                                              "not both")
     fn, accepted = _certify_function(args)
+    for name, _ in grid:
+        if name not in accepted:
+            raise CLIError("--grid", f"{name} is not a setting of --scheme {args.scheme}")
     if args.xi_ratio is not None and "xi_ratio" not in accepted:
-        raise CLIError("--xi-ratio", f"only for --scheme stc (Theorem 2), got --scheme {args.scheme}")
+        raise CLIError("--xi-ratio", f"only for --scheme etc and stc (Theorems 1, 2), got "
+                                     f"--scheme {args.scheme}")
     eps1 = args.eps1 if args.eps1 is not None else DEFAULT_EPS[args.scheme][0]
     eps2 = args.eps2 if args.eps2 is not None else DEFAULT_EPS[args.scheme][1]
     fallback = None if args.fallback.lower() == "none" else args.fallback
@@ -134,7 +138,7 @@ def run(args) -> int:
 
         def certify(overrides):
             kwargs = {k: v for k, v in {**base, **overrides}.items() if k in accepted}
-            for name in ("vartheta_min", "vartheta_max"):
+            for name in ("vartheta_min", "vartheta_max", "s_max"):
                 if name in kwargs and float(kwargs[name]).is_integer():
                     kwargs[name] = int(kwargs[name])
             return fn(loop, net, **kwargs)

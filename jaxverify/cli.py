@@ -282,7 +282,8 @@ def _print_runs(runs) -> None:
 
 # ---- jaxverify certify ----------------------------------------------------------------------
 
-GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2")
+GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2",
+              "s_max", "xi_ratio")
 DEFAULT_EPS = {"etc": (0.003, 0.002), "stc": (0.8, 0.6), "periodic": (None, None)}
 
 
@@ -312,8 +313,8 @@ def _add_certify(sub) -> None:
     p.add_argument("--g", type=float, default=500.0, help="g of (asl) (etc)")
     p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (stc)")
     p.add_argument("--xi-ratio", type=float, default=None,
-                   help="stc: impose Xi1 >= C Xi2 (without it the trace objective tends to make "
-                        "the trigger fire at every step)")
+                   help="etc, stc: impose Xi1 >= C Xi2 (without it the trace objective makes "
+                        "the trigger fire at every check)")
     p.add_argument("--objective", choices=("trace", "logdet"), default="trace",
                    help="min trace(P1), or max volume by majorization-minimization")
     p.add_argument("--with-sector", action="store_true",

@@ -125,6 +125,6 @@ def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_d
     assert "--certificate" in capsys.readouterr().err
 
 
-def test_certify_xi_ratio_is_for_the_self_trigger_only(capsys):
-    assert main(["certify", "--scheme", "etc", "--xi-ratio", "1"]) == EXIT_USAGE
+def test_certify_xi_ratio_is_for_the_triggered_schemes_only(capsys):
+    assert main(["certify", "--scheme", "periodic", "--xi-ratio", "1"]) == EXIT_USAGE
     assert "--xi-ratio" in capsys.readouterr().err

@@ -9,7 +9,7 @@ Decision variables (:func:`decision_shapes`): ``P`` (z x z), ``T1, T2`` (n x n),
 ``lam`` (one per IQC block) >= 0, the IQC multiplier being ``blockdiag(lam_b M_b)``.
 
 Senses (:data:`LMI_SENSE`): ``ma1_i1, ma1_i2, time_triggered`` must be ``< 0`` (strict: the
-caller adds a margin), ``region_*, range*`` must be ``>= 0``.
+caller adds a margin), ``region_*, range*`` and the optional ``xi_ratio`` must be ``>= 0``.
 
 Differences from the paper (see :func:`theorem1_blocks` and the tests):
 
@@ -60,7 +60,8 @@ __all__ = [
     "theorem1_lmis", "theorem1_lmis_over_range", "theorem1_parts", "time_triggered_lmi",
 ]
 
-LMI_SENSE = {"ma1": "< 0", "time_triggered": "< 0", "region": ">= 0", "range": ">= 0"}
+LMI_SENSE = {"ma1": "< 0", "time_triggered": "< 0", "region": ">= 0", "range": ">= 0",
+             "xi_ratio": ">= 0"}
 """The sense of each LMI, by name prefix."""
 
 
@@ -283,7 +284,7 @@ class _Ma1:
 def build_event_triggered(
     loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
     mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
-    sectors=None, weights_path=None,
+    sectors=None, weights_path=None, xi_ratio=None,
 ):
     """Assembles Theorem 1's SDP as a :class:`~jaxverify.certificates._assemble.Problem`.
 
@@ -322,6 +323,7 @@ def build_event_triggered(
     lmis = [LMI(f"ma1_i{i}[vartheta={vt:g}]", _Ma1(struct, profile, i), True, "<=0",
                 (loop, weights, jnp.asarray(rho), jnp.asarray(sigma), e1, e2, float(vt)))
             for vt in varthetas for i in (1, 2)]
+    lmis += asm.xi_ratio_lmis(xi_ratio)
     steps = vt_u if profile == "sound" else 1
     valid, valid_reasons, valid_info = asm.validity_lmis(struct, loop, model, steps=steps)
     if profile == "paper" and vt_u > 1:
@@ -332,7 +334,8 @@ def build_event_triggered(
                                  options=options, weights_path=weights_path, iqc_info=su.iqc_info)
     settings.update(vartheta_min=vt_l, vartheta_max=vt_u, varthetas_imposed=list(varthetas),
                     eps1=e1, eps2=e2, mu=mu_, g=g_, saturation_mode=saturation,
-                    r9_r10="corrected" if profile == "sound" else "printed", **valid_info)
+                    r9_r10="corrected" if profile == "sound" else "printed", xi_ratio=xi_ratio,
+                    **valid_info)
     return asm.Problem("event_triggered", profile, asm.variable_spec(struct, "event_triggered"),
                        tuple(lmis + valid), int(loop.n), settings, tuple(reasons))
 
@@ -340,7 +343,7 @@ def build_event_triggered(
 def certify_event_triggered(
     loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
     mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
-    sectors=None, weights_path=None,
+    sectors=None, weights_path=None, xi_ratio=None,
 ):
     """Theorem 1: an ellipsoidal inner approximation of the RoA and the trigger matrices Xi_1, Xi_2.
 
@@ -366,6 +369,9 @@ def certify_event_triggered(
             ``"ignore"`` (listed as a reason).
         sectors: ``(rho, sigma)`` overriding the computed sectors (e.g. negative controls).
         weights_path: recorded in ``settings["weights"]``.
+        xi_ratio: if set, also impose ``Xi_1 >= xi_ratio Xi_2``
+            (:func:`~jaxverify.certificates._assemble.xi_ratio_lmis`): without it the trace
+            objective returns Xi_2 >> Xi_1 and the trigger fires at every check.
 
     Returns:
         A :class:`~jaxverify.certificates._result.Certificate`; infeasibility and solver failures
@@ -380,5 +386,5 @@ def certify_event_triggered(
             loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, vartheta_min=vartheta_min,
             vartheta_max=vartheta_max, eps1=eps1, eps2=eps2, mu=mu, g=g, profile=profile,
             objective=objective, options=options, saturation=saturation, sectors=sectors,
-            weights_path=weights_path)
+            weights_path=weights_path, xi_ratio=xi_ratio)
         return solve_problem(problem, objective, options)

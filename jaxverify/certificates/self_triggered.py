@@ -324,9 +324,7 @@ def build_self_triggered(
     args = (loop, weights, jnp.asarray(rho), jnp.asarray(sigma), e1, e2, float(s_bar), consts)
     lmis = [LMI(f"{key}[s={s_bar}]", _Ma2(struct, profile, key), True, "<=0", args)
             for key in keys]
-    if xi_ratio is not None:
-        c = asm.check_real("xi_ratio", xi_ratio, lo=0.0, strict_lo=True)
-        lmis.append(LMI("xi_ratio", lambda v: v["Xi1"] - c * v["Xi2"], False, ">=0"))
+    lmis += asm.xi_ratio_lmis(xi_ratio)
     if profile == "paper":
         reasons.extend(_PAPER_REASONS)
     steps = s_bar if profile == "sound" else 1
@@ -384,12 +382,11 @@ def certify_self_triggered(
             ``"ignore"`` (listed as a reason).
         sectors: ``(rho, sigma)`` overriding the computed sectors (tests, negative controls).
         weights_path: recorded in ``settings["weights"]``.
-        xi_ratio: if set, also impose ``Xi-check_1 >= xi_ratio Xi-check_2`` (LMI ``xi_ratio``;
-            not part of Theorem 2, an extra constraint, so sound either way). The trace
-            objective leaves Xi free and the sound (ma2) gains from a large Xi-check_2 and a
-            small Xi-check_1 (``+ S``), so without it the solver returns a trigger for which
-            ``S(x(k_q), s) < 0`` for every s: transmission at every step (the fallback).
-            ``xi_ratio = 1`` (the error weighted no more than the state) restores long intervals.
+        xi_ratio: if set, also impose ``Xi-check_1 >= xi_ratio Xi-check_2``
+            (:func:`~jaxverify.certificates._assemble.xi_ratio_lmis`). Without it the sound
+            (ma2) gains from a large Xi-check_2 and a small Xi-check_1 (``+ S``), and the
+            solver returns a trigger for which ``S(x(k_q), s) < 0`` for every s: transmission
+            at every step (the fallback). ``xi_ratio = 1`` restores long intervals.
 
     Returns:
         A :class:`~jaxverify.certificates._result.Certificate` with ``scheme="self_triggered"``;

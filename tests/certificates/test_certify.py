@@ -78,6 +78,36 @@ def test_etc_sound_is_verified_and_sound(etc_sound):
     assert cert.ellipsoid is not None and cert.ellipsoid.area > 0
 
 
+def test_xi_ratio_saves_transmissions_and_stays_verified(etc_sound):
+    """Theorem 1 with Xi_1 >= Xi_2 (``xi_ratio=1``): verified and sound. From the boundary of
+    each certified ellipse, at vartheta = 1, the trigger of the certificate without the
+    constraint fires at almost every check (the trace objective makes Xi_2 >> Xi_1), the one
+    with it at fewer than half as many; every trajectory converges."""
+    from conftest import lqr_weights
+
+    from jaxverify.network import network_from_weights
+    from jaxverify.simulate import rollout_batch
+    from jaxverify.triggers import DynamicEventTrigger
+
+    net = network_from_weights(lqr_weights(), u_max=0.7)
+    loop = pendulum(with_sector=True)
+    cert = certify_event_triggered(loop, net, delta_rho=DELTA_RHO, options=FAST, xi_ratio=1.0,
+                                   **ETC)
+    _assert_verified(cert)
+    assert cert.sound and cert.settings["xi_ratio"] == 1.0 and "xi_ratio" in cert.lmi_max_eig
+    steps, mean = 400, {}
+    for name, c in (("free", etc_sound), ("ratio", cert)):
+        lam, vec = np.linalg.eigh(c.P1)
+        ang = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+        x0 = 0.999 * (vec @ (np.stack([np.cos(ang), np.sin(ang)]) / np.sqrt(lam)[:, None])).T
+        trig = DynamicEventTrigger(1, ETC["eps1"], ETC["eps2"], 0.05, 500.0, c.variables["Xi1"],
+                                   c.variables["Xi2"])
+        s = rollout_batch(loop, net, trig, x0, steps, summary=True)
+        assert np.all(np.asarray(s.converged)), name
+        mean[name] = float(np.mean(np.asarray(s.transmissions)))
+    assert mean["free"] > 0.9 * steps and mean["ratio"] < 0.5 * mean["free"], mean
+
+
 def test_certificate_json_round_trip(etc_sound):
     doc = etc_sound.to_json_dict()
     back = Certificate.from_json_dict(doc)

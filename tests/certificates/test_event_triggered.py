@@ -421,7 +421,7 @@ def test_errors(x64):
         Theorem1Structure.from_loop(loop, [weights[0], weights[1][:, :2], weights[2]])
     with pytest.raises(SettingError):
         lmi_sense("foo")
-    assert set(LMI_SENSE) == {"ma1", "time_triggered", "region", "range"}
+    assert set(LMI_SENSE) == {"ma1", "time_triggered", "region", "range", "xi_ratio"}
 
 
 def test_structure_of_the_paper_network(paper_net):

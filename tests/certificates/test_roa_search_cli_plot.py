@@ -101,6 +101,7 @@ def test_cli_grid_writes_json_lines_and_records_bad_points(tmp_path, capsys, sma
 @pytest.mark.parametrize("argv, flag", [
     (["--grid", "bogus=1,2"], "--grid"),
     (["--grid", "delta_rho"], "--grid"),
+    (["--grid", "s_max=2,3"], "s_max"),  # default --scheme etc: s_max is not its setting
     (["--search-delta-rho", "0.5,0.1"], "--search-delta-rho"),
     (["--delta-rho", "-1"], "delta_rho"),
     (["--vartheta-min", "6"], "vartheta_min"),
