@@ -7,7 +7,9 @@ width and depth.
 Each row is one ``solve()`` of :mod:`jaxverify.certificates._sdp`: compile (build), solve and
 the float64 check, as ``jaxverify certify`` runs them. "cold" is the first solve of a problem
 size in the process (it includes JAX's compilation of the LMI linearisations), "warm" the
-median of the next ``--repeats`` (at most 2 beyond the paper's size). Networks other than the paper's are random bias-free tanh
+median of the next ``--repeats`` (at most 2 beyond the paper's size). The paper's 3 x 3 grid of the issue (delta_rho 0.25, 0.35, 0.45 x delta_sigma 0.97, 1, 1.03,
+IBP and build included) is timed in the same process after the paper's row (skip it with
+``--no-grid``). Networks other than the paper's are random bias-free tanh
 networks (seeded), so their SDPs may be infeasible: the time to decide that is measured too.
 Writes benchmarks/results/sdp_solve[_quick].json and .png.
 """
@@ -73,6 +75,27 @@ def measure(net, options, repeats: int) -> dict:
     return {"cold": cold, "warm_median": med, "warm": warm, **sizes}
 
 
+GRID = [(dr, ds) for dr in (0.25, 0.35, 0.45) for ds in (0.97, 1.0, 1.03)]
+
+
+def grid_row(net) -> dict:
+    """The 9-point paper grid, one certificate per point as ``jaxverify certify --grid`` runs
+    it (IBP, build, solve, check), in this process (the LMI linearisations already compiled)."""
+    points = []
+    t0 = time.perf_counter()
+    with jax.enable_x64(True):
+        loop = pendulum(profile="paper")
+        for dr, ds in GRID:
+            t = time.perf_counter()
+            problem = build_event_triggered(loop, net, **{**SETTINGS, "delta_rho": dr,
+                                                          "delta_sigma": ds})
+            r = one_solve(problem, IPM)
+            points.append({"delta_rho": dr, "delta_sigma": ds, **r,
+                           "wall_s": time.perf_counter() - t})
+    return {"points": points, "wall_s": time.perf_counter() - t0,
+            "verified": sum(p["status"] == "verified" for p in points)}
+
+
 def table(rows: list[dict]) -> str:
     head = ("| network | solver | variables | LMI size | status | trace P1 | iterations | "
             "cold total s | warm build s | warm solve s | warm check s | warm total s |")
@@ -129,6 +152,7 @@ def main() -> int:
                         help="run Clarabel on random networks up to this width (it is slow)")
     parser.add_argument("--no-clarabel-paper", action="store_true",
                         help="skip Clarabel on the paper's network (minutes)")
+    parser.add_argument("--no-grid", action="store_true", help="skip the 9-point paper grid")
     args = parser.parse_args()
     weights = find_pendulum_weights()
     if weights is None:
@@ -157,6 +181,10 @@ def main() -> int:
 
     paper = load_weights(weights, u_max=0.7)
     run("paper 32x32", paper, "IPM", width=32, depth=2)
+    grid = None
+    if not (args.quick or args.no_grid):
+        grid = grid_row(paper)
+        print(f"paper grid: {grid['verified']}/9 verified, {grid['wall_s']:.1f} s", flush=True)
     if not (args.quick or args.no_clarabel_paper):
         run("paper 32x32", paper, "CLARABEL", width=32, depth=2)
     for w in widths:
@@ -173,7 +201,8 @@ def main() -> int:
     text = table([r for r in rows if not (r.get("sweep") == "depth" and r["depth"] == 2)])
     print(text)
     partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": rows,
-                                   "table": text, "complete": True}, indent=1, default=float))
+                                   "paper_grid": grid, "table": text, "complete": True},
+                                  indent=1, default=float))
     plot(rows, out / f"{stem}.png")
     print(f"wrote {out / f'{stem}.json'} and {out / f'{stem}.png'}")
     return 0
