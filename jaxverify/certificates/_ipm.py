@@ -459,7 +459,7 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
 
 
 def from_compiled(compiled, eps: float, nonstrict_eps: float):
-    """``(c, blocks_data, G, h)`` of a :class:`~jaxverify.certificates._sdp.CompiledProblem`.
+    """``(c, blocks_data, G, h)`` of a :class:`~jaxverify.certificates._compile.CompiledProblem`.
 
     An LMI ``F <= 0`` becomes the block ``-F - margin I >= 0`` (``F >= 0``: ``F - margin I``),
     the margin being ``eps`` for strict and ``nonstrict_eps`` for nonstrict constraints, as in

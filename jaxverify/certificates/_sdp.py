@@ -1,12 +1,13 @@
-"""Generic SDP machinery: decision-variable specs, affine-LMI compiler, solve, float64 check.
+"""SDP machinery: solver options, solve (built-in IPM or cvxpy), float64 check.
 
-Each certificate writes its LMIs once, as JAX functions of the unpacked decision variables,
-affine in them (DESIGN.md, "one JAX definition of each LMI"). :func:`compile_problem` turns
-each into ``F(d) = F0 + J d`` (``F0 = fn(0)``, ``J = jacfwd(fn)(0)``, float64, symmetrised),
-after checking that ``fn`` is affine; :func:`build_cvxpy` hands cvxpy one sparse affine
-expression per LMI. After the solve, :func:`check_point` calls the *original* JAX functions at
-the returned point in float64 NumPy; only that check makes a result ``verified`` (DESIGN.md,
-convention 7), so a solver's ``optimal_inaccurate`` whose point passes it is ``verified``.
+The decision variables are specified in :mod:`jaxverify.certificates._variables`, the LMIs
+compiled to ``F(d) = F0 + J d`` in :mod:`jaxverify.certificates._compile` (both re-exported
+here: this module is the one the certificates import). :func:`build_cvxpy` hands cvxpy one
+sparse affine expression per LMI; the IPM (:mod:`jaxverify.certificates._ipm`) takes the
+compiled form directly. After the solve, :func:`check_point` calls the *original* JAX
+functions at the returned point in float64 NumPy; only that check makes a result ``verified``
+(DESIGN.md, convention 7), so a solver's ``optimal_inaccurate`` whose point passes it is
+``verified``.
 
 Margins reported (see :mod:`jaxverify.certificates._result`): ``lmi_max_eig``, negative is
 good (``lambda_max`` for ``F <= 0``, ``-lambda_min`` for ``F >= 0``); ``variable_margins``,
@@ -30,7 +31,6 @@ Tolerances (fields of :class:`SolverOptions`):
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 import types
 from collections.abc import Callable, Mapping, Sequence
@@ -41,376 +41,39 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from jaxverify.certificates._compile import (  # noqa: F401  (re-exported)
+    LMI,
+    CompiledLMI,
+    CompiledProblem,
+    compile_problem,
+    jitted,
+    trace_objective,
+)
 from jaxverify.certificates._result import PointCheck, SolveResult, Status
-from jaxverify.errors import SettingError, ShapeError, SolverError
+from jaxverify.certificates._variables import (  # noqa: F401  (re-exported)
+    Var,
+    VariableSpec,
+    Vars,
+    diagonal,
+    full,
+    nonneg_scalar,
+    nonneg_vector,
+    scalar,
+    symmetric,
+    vector,
+)
+from jaxverify.errors import SettingError, SolverError
 
 if TYPE_CHECKING:  # cvxpy is imported where it is used: it takes a second to import
     import cvxpy as cp
 
-AFFINE_RTOL = 1e-8
-"""Relative tolerance of the affinity test of a compiled function at random probe points."""
-AFFINE_PROBE_SEED = 0
-"""Seed of the (local, deterministic) probe point of the affinity test."""
 DEFAULT_SOLVER_KWARGS: Mapping[str, Mapping[str, Any]] = types.MappingProxyType({
     "CLARABEL": types.MappingProxyType({"tol_feas": 1e-10, "tol_gap_abs": 1e-10,
                                         "tol_gap_rel": 1e-10}),
 })
 """Per-solver keyword defaults, overridden by ``SolverOptions.solver_kwargs``."""
 _ITER_KWARG = {"CLARABEL": "max_iter", "OSQP": "max_iter", "IPM": "max_iter"}  # others: "max_iters"
-_KINDS = ("symmetric", "full", "diagonal", "nonneg_vector", "vector", "scalar", "nonneg_scalar")
-_BOUNDS = (None, "nonstrict", "strict")
 _EPS64 = float(np.finfo(np.float64).eps)
-Vars = dict[str, jax.Array]
-
-
-@dataclasses.dataclass(frozen=True)
-class Var:
-    """One named decision variable (build it with :func:`symmetric`, :func:`full`, ...).
-
-    Attributes:
-        name: Key in the unpacked dict.
-        kind: One of ``symmetric``, ``full``, ``diagonal``, ``nonneg_vector``, ``vector``,
-            ``scalar``, ``nonneg_scalar``.
-        shape: ``(n,)`` for symmetric, diagonal and vectors, ``(r, c)`` for full, ``()`` else.
-        bound: ``None``, ``"nonstrict"`` or ``"strict"``: PSD / PD for a symmetric variable,
-            entries ``>= 0`` / ``>= eps`` for the diagonal and nonneg kinds.
-    """
-
-    name: str
-    kind: str
-    shape: tuple[int, ...]
-    bound: str | None = None
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name:
-            raise SettingError(f"expected a non-empty variable name, got {self.name!r}")
-        if self.kind not in _KINDS:
-            raise SettingError(f"expected kind in {_KINDS}, got {self.kind!r}")
-        ndim = {"full": 2, "scalar": 0, "nonneg_scalar": 0}.get(self.kind, 1)
-        shape = tuple(int(s) for s in self.shape)
-        if len(shape) != ndim or any(s < 1 for s in shape):
-            raise ShapeError(f"expected {ndim} positive sizes for {self.kind} {self.name!r}, "
-                             f"got {self.shape}")
-        object.__setattr__(self, "shape", shape)
-        allowed = {"symmetric": _BOUNDS, "diagonal": _BOUNDS, "nonneg_vector": _BOUNDS[1:],
-                   "nonneg_scalar": _BOUNDS[1:]}.get(self.kind, (None,))
-        if self.bound not in allowed:
-            raise SettingError(f"expected bound in {allowed} for {self.kind} {self.name!r}, "
-                               f"got {self.bound!r}")
-
-    @property
-    def size(self) -> int:
-        """Number of entries in the flat vector (``n(n+1)/2`` for symmetric)."""
-        n = self.shape[0] if self.shape else 1
-        return n * (n + 1) // 2 if self.kind == "symmetric" else int(np.prod(self.shape, dtype=int))
-
-    def index_map(self) -> np.ndarray:
-        """For a symmetric variable: ``(n, n)`` positions into its upper-triangle storage."""
-        n = self.shape[0]
-        rows, cols = np.triu_indices(n)
-        idx = np.zeros((n, n), dtype=np.int64)
-        idx[rows, cols] = idx[cols, rows] = np.arange(rows.size)
-        return idx
-
-    def unpack(self, seg: jax.Array) -> jax.Array:
-        """Storage segment -> value (gather/reshape only)."""
-        if self.kind == "symmetric":
-            return seg[self.index_map()]
-        if self.kind == "diagonal":
-            return jnp.diag(seg)
-        return seg[0] if not self.shape else seg.reshape(self.shape)
-
-    def pack(self, x: Any) -> jax.Array:
-        """Value -> storage segment (upper triangle of symmetric; diagonal may be a vector)."""
-        x = jnp.asarray(x)
-        n = self.shape[0] if self.shape else 1
-        want = {"symmetric": [(n, n)], "diagonal": [(n, n), (n,)]}.get(self.kind, [self.shape])
-        if x.shape not in want:
-            raise ShapeError(f"expected {self.name} of shape {' or '.join(map(str, want))}, "
-                             f"got {x.shape}")
-        if self.kind == "symmetric":
-            x = x[np.triu_indices(n)]
-        return (jnp.diagonal(x) if x.ndim == 2 and self.kind == "diagonal" else x).reshape(-1)
-
-
-def symmetric(name: str, n: int, psd: str | None = None) -> Var:
-    """Symmetric ``n x n``; ``psd``: None, ``"nonstrict"`` (PSD) or ``"strict"`` (``>= eps I``)."""
-    return Var(name, "symmetric", (n,), psd)
-
-
-def full(name: str, rows: int, cols: int) -> Var:
-    """Unstructured ``rows x cols`` matrix (stored row-major)."""
-    return Var(name, "full", (rows, cols))
-
-
-def diagonal(name: str, n: int, psd: str | None = None) -> Var:
-    """Diagonal ``n x n`` (stored as n entries); ``psd`` bounds its entries as for symmetric."""
-    return Var(name, "diagonal", (n,), psd)
-
-
-def nonneg_vector(name: str, n: int, strict: bool = False) -> Var:
-    """Vector with entries ``>= 0`` (``>= eps`` if strict)."""
-    return Var(name, "nonneg_vector", (n,), "strict" if strict else "nonstrict")
-
-
-def vector(name: str, n: int) -> Var:
-    """Unconstrained vector of length n."""
-    return Var(name, "vector", (n,))
-
-
-def scalar(name: str) -> Var:
-    """Unconstrained scalar."""
-    return Var(name, "scalar", ())
-
-
-def nonneg_scalar(name: str, strict: bool = False) -> Var:
-    """Scalar ``>= 0`` (``>= eps`` if strict)."""
-    return Var(name, "nonneg_scalar", (), "strict" if strict else "nonstrict")
-
-
-@dataclasses.dataclass(frozen=True)
-class VariableSpec:
-    """Ordered variables packed into one flat vector ``d`` (hashable: usable as a static arg).
-
-    Attributes:
-        variables: The variables, in storage order.
-    """
-
-    variables: tuple[Var, ...]
-
-    def __post_init__(self) -> None:
-        variables = tuple(self.variables)
-        if not all(isinstance(v, Var) for v in variables):
-            raise SettingError("expected a sequence of Var (use symmetric(), full(), ...)")
-        names = [v.name for v in variables]
-        dupes = sorted({n for n in names if names.count(n) > 1})
-        if dupes:
-            raise SettingError(f"expected unique variable names, got duplicates {dupes}")
-        object.__setattr__(self, "variables", variables)
-
-    @classmethod
-    def of(cls, *variables: Var) -> VariableSpec:
-        """``VariableSpec.of(symmetric("P", 3, psd="strict"), nonneg_vector("lam", 2))``."""
-        return cls(tuple(variables))
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        """Variable names in storage order."""
-        return tuple(v.name for v in self.variables)
-
-    @property
-    def size(self) -> int:
-        """Length of ``d``."""
-        return sum(v.size for v in self.variables)
-
-    def slices(self) -> dict[str, slice]:
-        """Slice of ``d`` holding each variable."""
-        out, start = {}, 0
-        for v in self.variables:
-            out[v.name], start = slice(start, start + v.size), start + v.size
-        return out
-
-    def unpack(self, d: Any) -> Vars:
-        """``d`` of shape ``(size,)`` -> dict name -> array; jit/grad/vmap-safe jnp indexing."""
-        d = jnp.asarray(d)
-        if d.shape != (self.size,):
-            raise ShapeError(f"expected d of shape ({self.size},), got {d.shape}")
-        sl = self.slices()
-        return {v.name: v.unpack(d[sl[v.name]]) for v in self.variables}
-
-    def pack(self, values: Mapping[str, Any]) -> jax.Array:
-        """Dict name -> array -> ``d`` (inverse of :meth:`unpack` on symmetric values)."""
-        missing = [n for n in self.names if n not in values]
-        extra = [n for n in values if n not in self.names]
-        if missing or extra:
-            raise SettingError(f"expected values for {list(self.names)}; missing {missing}, "
-                               f"unexpected {extra}")
-        return jnp.concatenate([v.pack(values[v.name]) for v in self.variables])
-
-
-@dataclasses.dataclass(frozen=True)
-class LMI:
-    """The inequality ``sym F(vars) <= 0`` (or ``>= 0``), ``F`` affine in the variables.
-
-    ``F(vars) = fn(vars)``, or ``fn(vars, args)`` when ``args`` is given. The second form is the
-    fast one: ``fn`` must then be hashable (a module-level function or a frozen dataclass with
-    ``__call__``) and ``args`` a pytree of arrays and numbers; :func:`compile_problem` compiles
-    its linearisation once per ``(fn, variables)`` and reuses it for every ``args`` of the same
-    shapes (the LMIs of a grid of certificates).
-
-    Attributes:
-        name: Constraint name, e.g. ``"ma1_vartheta_u"``.
-        fn: JAX function to a ``(k, k)`` matrix; its symmetric part counts.
-        strict: If True, ``<= -eps I`` (``>= eps I``) in the solve, with margin in the check.
-        sense: ``"<=0"`` (negative semidefinite) or ``">=0"`` (positive semidefinite).
-        args: None, or the second argument of ``fn``.
-    """
-
-    name: str
-    fn: Callable[..., jax.Array]
-    strict: bool
-    sense: str = "<=0"
-    args: Any = None
-
-    def __post_init__(self) -> None:
-        if self.sense not in ("<=0", ">=0"):
-            raise SettingError(f"expected sense '<=0' or '>=0' for {self.name!r}, "
-                               f"got {self.sense!r}")
-        if not callable(self.fn):
-            raise SettingError(f"expected a callable fn for LMI {self.name!r}")
-
-    def value(self, variables: Vars) -> jax.Array:
-        """``F(variables)``."""
-        return self.fn(variables) if self.args is None else self.fn(variables, self.args)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class CompiledLMI:
-    """``sym fn(unpack(d)) = f0 + reshape(A @ d, (k, k), order="F")``, A sparse ``(k*k, size)``."""
-
-    lmi: LMI
-    f0: np.ndarray
-    A: sp.csc_matrix
-
-    def evaluate(self, d: Any) -> np.ndarray:
-        """The compiled affine map at ``d`` (NumPy float64)."""
-        k = self.f0.shape[0]
-        return self.f0 + (self.A @ np.asarray(d, dtype=np.float64)).reshape((k, k), order="F")
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class CompiledProblem:
-    """Output of :func:`compile_problem`: LMIs, objective ``c @ d + c0`` (``c`` None: none)."""
-
-    spec: VariableSpec
-    lmis: tuple[CompiledLMI, ...]
-    c: np.ndarray | None
-    c0: float
-
-
-def _linearise(f: Callable[[jax.Array], jax.Array], m: int,
-               what: str) -> tuple[np.ndarray, np.ndarray]:
-    """Value at 0 and Jacobian ``(*out, m)`` of ``f`` (one jacfwd); raises if not affine."""
-    zero = jnp.zeros(m, dtype=jnp.float64)
-    jac, val = jax.jacfwd(lambda d: (f(d),) * 2, has_aux=True)(zero)
-    f0, jac = np.asarray(val, dtype=np.float64), np.asarray(jac, dtype=np.float64)
-    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
-        raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
-    jac2 = jac.reshape(-1, m)
-    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
-    for p in (probe, -probe):
-        got = np.asarray(f(jnp.asarray(p)), dtype=np.float64).reshape(-1)
-        _check_affine(what, got, f0.reshape(-1), jac2, p)
-    return f0, jac
-
-
-@functools.lru_cache(maxsize=256)
-def _jitted_linearisation(fn: Callable[..., jax.Array], spec: VariableSpec):
-    """``args -> (F(0), dF/dd, F(probe), F(-probe))`` for ``F = fn(unpack(d), args)``, jitted.
-
-    One ``jacfwd`` per variable: a variable's tangent then flows only through the terms it
-    enters (jacfwd in the flat ``d`` would push all ``m`` tangents through every term).
-    """
-    def linearisation(args, probe):
-        zero = spec.unpack(jnp.zeros(spec.size))
-        f0 = jnp.asarray(fn(zero, args))
-        jacs = []
-        for var in spec.variables:
-            def of_var(seg, var=var):
-                return jnp.asarray(fn({**zero, var.name: var.unpack(seg)}, args))
-            jacs.append(jax.jacfwd(of_var)(jnp.zeros(var.size)).reshape(*f0.shape, var.size))
-        return (f0, jnp.concatenate(jacs, axis=-1), jnp.asarray(fn(spec.unpack(probe), args)),
-                jnp.asarray(fn(spec.unpack(-probe), args)))
-    return jax.jit(linearisation)
-
-
-@functools.lru_cache(maxsize=256)
-def _jitted(fn: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
-    """``jax.jit(fn)``, one per hashable LMI function (the check of :func:`check_point`)."""
-    return jax.jit(fn)
-
-
-def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_linearise` for an LMI with ``args``, through :func:`_jitted_linearisation`."""
-    m = spec.size
-    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
-    try:
-        lin = _jitted_linearisation(lmi.fn, spec)
-    except TypeError as exc:  # fn not hashable
-        raise SettingError(f"expected a hashable fn for LMI {lmi.name!r} with args: {exc}") \
-            from None
-    f0, jac, f_pos, f_neg = (np.asarray(a, dtype=np.float64) for a in lin(lmi.args, probe))
-    what = f"LMI {lmi.name!r}"
-    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
-        raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
-    jac2 = jac.reshape(-1, m)
-    for p, got in ((probe, f_pos), (-probe, f_neg)):
-        _check_affine(what, got.reshape(-1), f0.reshape(-1), jac2, p)
-    return f0, jac
-
-
-def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2: np.ndarray,
-                  p: np.ndarray) -> None:
-    scale = 1.0 + np.max(np.abs(f0)) + np.max(np.abs(jac2) @ np.abs(p))
-    err = float(np.max(np.abs(got - f0 - jac2 @ p)))
-    if not err <= AFFINE_RTOL * scale:
-        raise SettingError(
-            f"{what} is not affine in the decision variables: at a random point it differs "
-            f"from its linearisation at 0 by {err:.3g} (relative {err / scale:.3g}, "
-            f"expected <= {AFFINE_RTOL:g})")
-
-
-def _out_shape(f: Callable[[jax.Array], jax.Array], m: int) -> tuple[int, ...]:
-    return jax.eval_shape(f, jax.ShapeDtypeStruct((m,), jnp.float64)).shape
-
-
-def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
-                    objective: Callable[[Vars], jax.Array] | None = None) -> CompiledProblem:
-    """Compiles LMIs and an affine objective (minimised) to sparse affine maps of ``d``.
-
-    Raises:
-        SettingError: Duplicate LMI names, no variables, a function not affine or not finite.
-        ShapeError: An LMI not returning a square matrix, or the objective not a scalar.
-    """
-    names = [lmi.name for lmi in lmis]
-    if len(set(names)) != len(names):
-        raise SettingError(f"expected unique LMI names, got {names}")
-    m = spec.size
-    if m == 0:
-        raise SettingError("expected at least one decision variable")
-    compiled = []
-    with jax.enable_x64(True):
-        for lmi in lmis:
-            fn = lambda d, lmi=lmi: jnp.asarray(lmi.value(spec.unpack(d)))  # noqa: E731
-            shape = _out_shape(fn, m) if lmi.args is None else None
-            if shape is None:
-                f0, jac = _linearise_cached(lmi, spec)
-                shape = f0.shape
-            if len(shape) != 2 or shape[0] != shape[1]:
-                raise ShapeError(f"expected LMI {lmi.name!r} to return a square matrix, "
-                                 f"got shape {shape}")
-            if lmi.args is None:
-                f0, jac = _linearise(fn, m, f"LMI {lmi.name!r}")
-            k = shape[0]
-            jac = 0.5 * (jac + jac.transpose(1, 0, 2))
-            a = sp.csc_matrix(jac.transpose(1, 0, 2).reshape(k * k, m))  # row i + k j: order F
-            compiled.append(CompiledLMI(lmi, 0.5 * (f0 + f0.T), a))
-        c, c0 = None, 0.0
-        if objective is not None:
-            obj = lambda d: jnp.asarray(objective(spec.unpack(d)))  # noqa: E731
-            if _out_shape(obj, m) != ():
-                raise ShapeError(f"expected the objective to return a scalar, "
-                                 f"got shape {_out_shape(obj, m)}")
-            v0, c = _linearise(obj, m, "the objective")
-            c0 = float(v0)
-    return CompiledProblem(spec, tuple(compiled), c, c0)
-
-
-def trace_objective(name: str, weight: Any | None = None) -> Callable[[Vars], jax.Array]:
-    """Objective ``trace(weight @ vars[name])``, or ``trace(vars[name])`` if weight is None."""
-    def objective(v: Vars) -> jax.Array:
-        return jnp.trace(v[name] if weight is None else jnp.asarray(weight) @ v[name])
-    return objective
 
 
 @dataclasses.dataclass(frozen=True)
@@ -520,7 +183,7 @@ def check_point(spec: VariableSpec, lmis: Sequence[LMI], d: Any,
     with jax.enable_x64(True):
         values = spec.unpack(jnp.asarray(np.asarray(d, dtype=np.float64)))
         for lmi in lmis:
-            value = lmi.value(values) if lmi.args is None else _jitted(lmi.fn)(values, lmi.args)
+            value = lmi.value(values) if lmi.args is None else jitted(lmi.fn)(values, lmi.args)
             eig, roundoff = _spectrum(np.asarray(value, dtype=np.float64))
             signed = margins[lmi.name] = float(eig[-1] if lmi.sense == "<=0" else -eig[0])
             ok = (signed + roundoff <= -options.check_margin if lmi.strict

@@ -335,7 +335,8 @@ def build_event_triggered(
     settings.update(vartheta_min=vt_l, vartheta_max=vt_u, varthetas_imposed=list(varthetas),
                     eps1=e1, eps2=e2, mu=mu_, g=g_, saturation_mode=saturation,
                     r9_r10="corrected" if profile == "sound" else "printed", xi_ratio=xi_ratio,
-                    **valid_info)
+                    alpha_update="reset", **valid_info)  # the trigger rule the proof covers:
+    # alpha >= 0 (Remark 1) needs the post-reset beta in (as3) (DESIGN item 8)
     return asm.Problem("event_triggered", profile, asm.variable_spec(struct, "event_triggered"),
                        tuple(lmis + valid), int(loop.n), settings, tuple(reasons))
 

@@ -71,8 +71,9 @@ def test_etc_sound_is_verified_and_sound(etc_sound):
     s = cert.settings
     for key in ("scheme", "profile", "delta_rho", "delta_sigma", "vartheta_min", "vartheta_max",
                 "eps1", "eps2", "mu", "g", "n", "objective", "u_max", "saturation", "iqc",
-                "solver", "weights", "intersample_steps"):
+                "solver", "weights", "intersample_steps", "alpha_update"):
         assert key in s, key
+    assert s["alpha_update"] == "reset"  # Remark 1's alpha >= 0 needs the post-reset beta
     assert s["saturation"] == "modelled" and s["a"] == 9  # 4 + 4 hidden + 1 saturation
     assert s["iqc"][0]["filter"] == "slope"
     assert cert.ellipsoid is not None and cert.ellipsoid.area > 0
