@@ -109,8 +109,8 @@ class _Group:
     piv_vars: np.ndarray  # the variable of each pivot term (one term each: MAX_PIVOTS)
     V: np.ndarray  # (k, R) eigenvectors of the other variables' matrices (g == 1 only)
     eig_lam: np.ndarray  # (R,) their eigenvalues
-    eig_vars: np.ndarray  # variables in eigen form, increasing; their terms are contiguous
-    eig_starts: np.ndarray
+    eig_vars: np.ndarray  # variables in eigen form, increasing
+    eig_seg: np.ndarray  # (R,) which of them each eigen term belongs to
 
 
 def _pivot_forms(A: sp.csc_matrix, k: int):
@@ -177,13 +177,13 @@ def _make_group(f0s, As) -> _Group:
             vs.append(v), lams.append(lam[t]), lam_own.append(j)
     A_dense = A[:, dense].toarray().T.reshape(len(dense), g, k, k)
     K, R = own.size, len(vs)
-    eig_vars, eig_starts = np.unique(np.asarray(lam_own, dtype=np.int64), return_index=True)
+    eig_vars, eig_seg = np.unique(np.asarray(lam_own, dtype=np.int64), return_inverse=True)
     Y, y_index = (np.unique(ys, axis=0, return_inverse=True) if K
                   else (np.zeros((0, k)), np.zeros(0, dtype=np.int64)))
     V = np.array(vs).T if R else np.zeros((k, 0))
     return _Group(np.stack(f0s), sp.csr_matrix(A), dense, A_dense,
                   piv, Y.T, y_index.reshape(-1), own, V,
-                  np.asarray(lams), eig_vars, eig_starts)
+                  np.asarray(lams), eig_vars, eig_seg.reshape(-1))
 
 
 def _groups(blocks) -> list[_Group]:
@@ -230,7 +230,7 @@ def _single_schur(t: dict, X: jax.Array, Z: jax.Array, M: jax.Array) -> jax.Arra
 
 
 @functools.partial(jax.jit, static_argnames=("m",))
-def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> jax.Array:
+def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
     M = jnp.zeros((m, m), dtype=G.dtype)
     for t, X, Z in zip(terms, Xs, Zs):
         D, A = t["dense"], t["A_dense"]
@@ -255,14 +255,12 @@ def _schur(terms, Xs, Zs, G: np.ndarray, lp_w: np.ndarray, m: int):
 
 
 def _terms(gr: _Group) -> dict:
-    """The arrays of a group that :func:`_schur` uses (segment ids instead of starts)."""
-    eig_seg = np.repeat(np.arange(gr.eig_starts.size), np.diff(np.r_[gr.eig_starts,
-                                                                      gr.eig_lam.size]))
+    """The arrays of a group that :func:`_schur` uses, as JAX arrays."""
     with jax.enable_x64(True):
         return {k: jnp.asarray(v) for k, v in dict(
             dense=gr.dense, A_dense=gr.A_dense, pivots=gr.pivots, y_index=gr.y_index, Y=gr.Y,
             piv_vars=gr.piv_vars, V=gr.V, eig_lam=gr.eig_lam, eig_vars=gr.eig_vars,
-            eig_seg=eig_seg).items()}
+            eig_seg=gr.eig_seg).items()}
 
 
 def _max_step(X: np.ndarray, dX: np.ndarray) -> float:

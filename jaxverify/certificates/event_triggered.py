@@ -332,11 +332,12 @@ def build_event_triggered(
     settings = asm.base_settings(loop, net, model, scheme="event_triggered", profile=profile,
                                  delta_rho=dr, delta_sigma=ds, objective=objective,
                                  options=options, weights_path=weights_path, iqc_info=su.iqc_info)
+    # alpha_update: the trigger rule the proof covers; alpha >= 0 (Remark 1) needs the
+    # post-reset beta in (as3) (DESIGN item 8)
     settings.update(vartheta_min=vt_l, vartheta_max=vt_u, varthetas_imposed=list(varthetas),
                     eps1=e1, eps2=e2, mu=mu_, g=g_, saturation_mode=saturation,
                     r9_r10="corrected" if profile == "sound" else "printed", xi_ratio=xi_ratio,
-                    alpha_update="reset", **valid_info)  # the trigger rule the proof covers:
-    # alpha >= 0 (Remark 1) needs the post-reset beta in (as3) (DESIGN item 8)
+                    alpha_update="reset", **valid_info)
     return asm.Problem("event_triggered", profile, asm.variable_spec(struct, "event_triggered"),
                        tuple(lmis + valid), int(loop.n), settings, tuple(reasons))
 
