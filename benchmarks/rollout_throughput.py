@@ -24,8 +24,9 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxverify import DynamicEventTrigger, find_pendulum_weights, load_weights, pendulum  # noqa: E402
-from jaxverify.simulate import rollout_batch  # noqa: E402
+from jaxverify import (  # noqa: E402
+    DynamicEventTrigger, find_pendulum_weights, load_weights, pendulum, rollout_batch,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))

@@ -4,7 +4,7 @@ width and depth.
 
     .venv/bin/python benchmarks/sdp_solve.py [--quick] [--repeats 5] [--clarabel-max-width 16]
 
-Each row is one ``solve()`` of :mod:`jaxverify.certificates._sdp`: compile (build), solve and
+Each row is one ``solve()`` of :mod:`jaxverify.sdp.solve`: compile (build), solve and
 the float64 check, as ``jaxverify certify`` runs them. "cold" is the first solve of a problem
 size in the process (it includes JAX's compilation of the LMI linearisations), "warm" the
 median of the next ``--repeats`` (at most 2 beyond the paper's size). The paper's 3 x 3 grid of the issue (delta_rho 0.25, 0.35, 0.45 x delta_sigma 0.97, 1, 1.03,
@@ -26,12 +26,10 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxverify import find_pendulum_weights, load_weights, pendulum
+from jaxverify import find_pendulum_weights, load_weights, network_from_weights, pendulum
 from jaxverify.certificates import build_event_triggered
-from jaxverify.certificates._assemble import CLARABEL_TOLERANCES
-from jaxverify.certificates._sdp import SolverOptions, solve, trace_objective
-from jaxverify.certificates.roa import p1_weight
-from jaxverify.network import network_from_weights
+from jaxverify.certificates.objectives import p1_weight
+from jaxverify.sdp import CLARABEL_TOLERANCES, SolverOptions, solve, trace_objective
 
 ROOT = Path(__file__).resolve().parent.parent
 SETTINGS = dict(delta_rho=0.35, delta_sigma=1.0, vartheta_min=1, vartheta_max=5, eps1=0.003,

@@ -21,8 +21,9 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxverify import DynamicEventTrigger, find_pendulum_weights, load_weights, pendulum  # noqa: E402
-from jaxverify.validate import monte_carlo  # noqa: E402
+from jaxverify import (  # noqa: E402
+    DynamicEventTrigger, find_pendulum_weights, load_weights, monte_carlo, pendulum,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 P1 = np.array([[20.0, 1.5], [1.5, 0.5]])  # an ellipse with |x1| <= ~0.3, |x2| <= ~1.9

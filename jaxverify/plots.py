@@ -1,7 +1,9 @@
-"""Matplotlib figures. Every function writes one file and returns its path.
+"""Matplotlib figures. Every function returns a :class:`matplotlib.figure.Figure` (its artists
+can be inspected) and, given ``path``, also writes it there (:func:`save_figure`).
 
-matplotlib is imported inside each function with the Agg backend, so importing jaxverify
-never touches a display.
+The figures are plain ``Figure`` objects, not pyplot's: no global figure registry, no display,
+nothing to close. matplotlib is imported inside each function, so importing jaxverify does not
+load it.
 """
 
 from __future__ import annotations
@@ -10,41 +12,53 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxverify.certificates.result import Certificate
+from jaxverify.errors import ShapeError
 
-def _pyplot():
+
+def _figure(figsize):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=figsize)
+
+
+def _colors() -> list[str]:
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
 
 
-def _save(plt, fig, path) -> Path:
+def save_figure(fig, path) -> Path:
+    """Writes ``fig`` to ``path`` (format from the suffix, 130 dpi); returns the path."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
-    plt.close(fig)
     return path
 
 
-def plot_simulation(runs: list[dict], path, Ts: float | None = None) -> Path:
+def _done(fig, path):
+    if path is not None:
+        save_figure(fig, path)
+    return fig
+
+
+def plot_simulation(runs: list[dict], path=None, Ts: float | None = None):
     """States x1, x2, xi over time and the inter-transmission intervals (as the paper's Figs. 4-5).
 
     Args:
         runs: one dict per trajectory with ``label``, ``eta`` (steps+1, z) and
             ``transmission_steps`` (the instants k_q).
-        path: the image file to write.
+        path: if given, the image file to write.
         Ts: sampling time; the time axis is in seconds if given, else in steps.
     """
-    plt = _pyplot()
     z = np.asarray(runs[0]["eta"]).shape[1]
     names = ["$x_1$", "$x_2$"] + [f"$\\xi_{{{i + 1}}}$" for i in range(z - 2)]
     rows = z + len(runs)
-    fig, axes = plt.subplots(rows, 1, figsize=(8, 1.8 * rows), sharex=True)
+    fig = _figure((8, 1.8 * rows))
+    axes = fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
     scale = Ts if Ts else 1.0
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colors = _colors()
     for r, run in enumerate(runs):
         color = colors[r % len(colors)]
         eta = np.asarray(run["eta"])
@@ -56,8 +70,8 @@ def plot_simulation(runs: list[dict], path, Ts: float | None = None) -> Path:
         if instants.size:
             intervals = np.diff(np.append(instants, eta.shape[0] - 1))
             markers, stems, _ = ax.stem(instants * scale, intervals, basefmt=" ")
-            plt.setp(stems, linewidth=0.6, color=color)
-            plt.setp(markers, markersize=2.5, color=color)
+            stems.set(linewidth=0.6, color=color)
+            markers.set(markersize=2.5, color=color)
         ax.set_ylabel("interval\n(steps)")
         ax.set_title(f"inter-transmission intervals, {run['label']} ({instants.size} transmissions)",
                      fontsize=8, loc="left")
@@ -67,7 +81,7 @@ def plot_simulation(runs: list[dict], path, Ts: float | None = None) -> Path:
         axes[i].grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)" if Ts else "step k")
-    return _save(plt, fig, path)
+    return _done(fig, path)
 
 
 def _ellipse_points(P1: np.ndarray, num: int = 400) -> np.ndarray:
@@ -90,14 +104,14 @@ def _region_lines(ax, W1: np.ndarray, p_bar: np.ndarray, xlim, ylim, **style) ->
             style.pop("label", None)
 
 
-def plot_roa(certificates, path, W1, phi: float | None = None, labels=None,
-             p_bar=None, margin: float = 1.3) -> Path:
+def plot_roa(certificates, path=None, W1=None, phi: float | None = None, labels=None,
+             p_bar=None, margin: float = 1.3):
     """Certified ellipses ``x^T P1 x = 1`` with the region lines, as the paper's Figs. 6-7.
 
     Args:
-        certificates: :class:`~jaxverify.certificates._result.Certificate` objects (or their
+        certificates: :class:`~jaxverify.certificates.result.Certificate` objects (or their
             JSON dicts); those without an ellipsoid are skipped. 2-D states only.
-        path: the image file to write.
+        path: if given, the image file to write.
         W1: first-layer weights ``(a_1, 2)``; the dashed lines are ``|W1_j x| = p_bar_j``.
         phi: if given, the lines ``|x1| = phi`` where the plant IQC holds (dotted).
         labels: one legend label per certificate (default: scheme, profile, delta_rho).
@@ -105,17 +119,13 @@ def plot_roa(certificates, path, W1, phi: float | None = None, labels=None,
             ``settings["delta_rho"]`` (one set of lines per distinct value).
         margin: axes extent as a multiple of the largest ellipse's extent.
     """
-    plt = _pyplot()
-    from jaxverify.certificates._result import Certificate
-
     certs = [Certificate.from_json_dict(c) if isinstance(c, dict) else c for c in certificates]
     W1 = np.asarray(W1, dtype=np.float64)
     if W1.ndim != 2 or W1.shape[1] != 2:
-        from jaxverify.errors import ShapeError
-
         raise ShapeError(f"expected W1 of shape (a1, 2) for a 2-D plot, got {W1.shape}")
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig = _figure((6.4, 5.2))
+    ax = fig.subplots()
+    colors = _colors()
     extent = np.zeros(2)
     drawn = []
     for i, cert in enumerate(certs):
@@ -159,12 +169,12 @@ def plot_roa(certificates, path, W1, phi: float | None = None, labels=None,
     ax.set_title("certified inner approximations of the RoA", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper right")
-    return _save(plt, fig, path)
+    return _done(fig, path)
 
 
-def plot_validation(P1, path, *, roa_axes=None, roa_mask=None, x=None, transmitted=None,
+def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, transmitted=None,
                     W1=None, p_bar=None, phi: float | None = None, counterexamples=None,
-                    title: str = "", margin: float = 1.3) -> Path:
+                    title: str = "", margin: float = 1.3):
     """A validated certificate in the ``(x1, x2)`` plane (2-D states only).
 
     Draws the certified ellipse ``x^T P1 x = 1``, the empirical RoA grid (converged points
@@ -175,9 +185,9 @@ def plot_validation(P1, path, *, roa_axes=None, roa_mask=None, x=None, transmitt
 
     Args:
         P1: ``(2, 2)`` the certified ellipsoid.
-        path: the image file to write.
+        path: if given, the image file to write.
         roa_axes, roa_mask: the grid axes ``(x1 values, x2 values)`` and the ``(len(x1),
-            len(x2))`` converged mask of :func:`jaxverify.validate.empirical_roa`; None: no grid.
+            len(x2))`` converged mask of :func:`jaxverify.validation.report.empirical_roa`; None: no grid.
         x, transmitted: ``(K, steps + 1, 2)`` trajectories and their ``(K, steps)`` transmission
             flags; None: no trajectories.
         W1, p_bar: first-layer weights ``(a_1, 2)`` and bounds (scalar or ``(a_1,)``); both
@@ -190,8 +200,6 @@ def plot_validation(P1, path, *, roa_axes=None, roa_mask=None, x=None, transmitt
     Raises:
         ShapeError: an argument does not fit a 2-D state.
     """
-    from jaxverify.errors import ShapeError
-
     P1 = np.asarray(P1, np.float64)
     if P1.shape != (2, 2):
         raise ShapeError(f"expected P1 of shape (2, 2) for a 2-D plot, got {P1.shape}")
@@ -214,10 +222,10 @@ def plot_validation(P1, path, *, roa_axes=None, roa_mask=None, x=None, transmitt
         W1 = np.asarray(W1, np.float64)
         if W1.ndim != 2 or W1.shape[1] != 2:
             raise ShapeError(f"expected W1 of shape (a1, 2) for a 2-D plot, got {W1.shape}")
-    plt = _pyplot()
     from matplotlib.patches import Patch
 
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
+    fig = _figure((6.4, 5.2))
+    ax = fig.subplots()
     ell = _ellipse_points(P1)
     if roa_mask is not None:
         xlim = (roa_axes[0][0], roa_axes[0][-1])
@@ -264,4 +272,4 @@ def plot_validation(P1, path, *, roa_axes=None, roa_mask=None, x=None, transmitt
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(handles=handles + ax.get_legend_handles_labels()[0], fontsize=7, loc="upper right")
-    return _save(plt, fig, path)
+    return _done(fig, path)

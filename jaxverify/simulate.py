@@ -175,7 +175,7 @@ def _float_dtype(*trees):
     return jnp.result_type(*leaves) if leaves else jnp.result_type(float)
 
 
-def _rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summary):
+def rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summary):
     """Rollouts of ``B`` trajectories at once, time-major: ``lax.scan`` over ``k`` of a step
     ``vmap``-ed over the batch.
 
@@ -279,7 +279,7 @@ def _rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summa
 
 def _rollout(loop, net, trigger, x0, converge_tol, steps, summary):
     """One trajectory: the batched rollout with ``B = 1``."""
-    out = _rollout_many(loop, net, trigger, jnp.asarray(x0)[None], None, converge_tol, steps,
+    out = rollout_many(loop, net, trigger, jnp.asarray(x0)[None], None, converge_tol, steps,
                         summary)
     return jax.tree.map(lambda leaf: leaf[0], out)
 
@@ -290,9 +290,9 @@ _rollout_jit = jax.jit(_rollout, static_argnames=("steps", "summary"))
 def _batch(loop, net, trigger, x0s, varthetas, converge_tol, steps, summary):
     """``(N, n)`` states, optionally times ``(V,)`` intervals, flattened to one batch axis."""
     if varthetas is None:
-        return _rollout_many(loop, net, trigger, x0s, None, converge_tol, steps, summary)
+        return rollout_many(loop, net, trigger, x0s, None, converge_tol, steps, summary)
     V, N = varthetas.shape[0], x0s.shape[0]
-    flat = _rollout_many(loop, net, trigger, jnp.tile(x0s, (V, 1)), jnp.repeat(varthetas, N),
+    flat = rollout_many(loop, net, trigger, jnp.tile(x0s, (V, 1)), jnp.repeat(varthetas, N),
                          converge_tol, steps, summary)
     return jax.tree.map(lambda leaf: leaf.reshape((V, N) + leaf.shape[1:]), flat)
 

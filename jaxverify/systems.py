@@ -7,6 +7,8 @@ R^kappa, augmented state ``eta = Col(x, xi)`` in R^z with ``z = n + psi``.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import Callable
 
 import jax.numpy as jnp
@@ -21,6 +23,19 @@ SCHUR_TOL = 1e-12  # spectral radius of A_Phi must be below 1 - SCHUR_TOL
 def _check_shape(name: str, value, shape: tuple[int, ...]) -> None:
     if has_shape(value) and tuple(value.shape) != tuple(shape):
         raise ShapeError(f"expected {name} of shape {tuple(shape)}, got {tuple(value.shape)}")
+
+
+def _check_state_space(obj, names: tuple[str, ...]) -> tuple[int, int, int, int] | None:
+    """Checks ``x+ = A x + B v + F w``, ``y = C x + D v + G w`` for the fields ``names = (A, B,
+    F, C, D, G)`` of ``obj``; returns the sizes ``(x, v, w, y)``, or None while the leaves are
+    placeholders (JAX rebuilding the pytree)."""
+    A, B, F, C, _, _ = (getattr(obj, name) for name in names)
+    if not all(has_shape(m) for m in (A, B, F, C)):
+        return None
+    x, v, w, y = A.shape[0], B.shape[-1], F.shape[-1], C.shape[0]
+    for name, shape in zip(names, ((x, x), (x, v), (x, w), (y, x), (y, v), (y, w))):
+        _check_shape(name, getattr(obj, name), shape)
+    return x, v, w, y
 
 
 def x_minus_sin_x(nu):
@@ -49,19 +64,9 @@ class Plant:
     nu_bound: float | None = static_field(default=None)
 
     def __post_init__(self):
-        if not all(has_shape(getattr(self, f)) for f in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma")):
+        names = ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma", "G_Gamma")
+        if _check_state_space(self, names) is None:
             return
-        n, m, w = self.A_Gamma.shape[0], self.B_Gamma.shape[-1], self.F_Gamma.shape[-1]
-        v = self.C_Gamma.shape[0]
-        for name, shape in (
-            ("A_Gamma", (n, n)),
-            ("B_Gamma", (n, m)),
-            ("F_Gamma", (n, w)),
-            ("C_Gamma", (v, n)),
-            ("D_Gamma", (v, m)),
-            ("G_Gamma", (v, w)),
-        ):
-            _check_shape(name, getattr(self, name), shape)
         if is_concrete(self.G_Gamma) and np.any(np.asarray(self.G_Gamma) != 0):
             raise SettingError(
                 "G_Gamma must be zero: with omega feeding nu directly the loop has an algebraic "
@@ -106,20 +111,11 @@ class IQCFilter:
     names: tuple[str, ...] = static_field(default=())
 
     def __post_init__(self):
-        if not all(has_shape(getattr(self, f)) for f in ("A_Phi", "B_Phi", "F_Phi", "C_Phi")):
+        sizes = _check_state_space(self, ("A_Phi", "B_Phi", "F_Phi", "C_Phi", "D_Phi", "G_Phi"))
+        if sizes is None:
             return
-        psi, v, w = self.A_Phi.shape[0], self.B_Phi.shape[-1], self.F_Phi.shape[-1]
-        kappa = self.C_Phi.shape[0]
-        for name, shape in (
-            ("A_Phi", (psi, psi)),
-            ("B_Phi", (psi, v)),
-            ("F_Phi", (psi, w)),
-            ("C_Phi", (kappa, psi)),
-            ("D_Phi", (kappa, v)),
-            ("G_Phi", (kappa, w)),
-            ("M_Theta", (kappa, kappa)),
-        ):
-            _check_shape(name, getattr(self, name), shape)
+        psi, _, _, kappa = sizes
+        _check_shape("M_Theta", self.M_Theta, (kappa, kappa))
         if self.blocks and sum(self.blocks) != kappa:
             raise ShapeError(f"expected IQC blocks summing to kappa = {kappa}, got {self.blocks}")
         if is_concrete(self.A_Phi) and psi > 0:
@@ -284,6 +280,41 @@ def pendulum_sector(phi: float) -> tuple[float, float]:
 def pendulum_slope(phi: float) -> tuple[float, float]:
     """Slope bounds ``[0, 1 - cos phi]`` of ``x1 - sin x1`` on ``|x1| <= phi``."""
     return 0.0, float(1.0 - np.cos(phi))
+
+
+def _x_minus_sin_x_bound(phi: float) -> float:
+    return phi - math.sin(phi)  # odd and increasing: the largest |nu - sin nu| is at nu = phi
+
+
+@dataclasses.dataclass(frozen=True)
+class Nonlinearity:
+    """What the certificates may rely on about a scalar plant nonlinearity ``omega = fn(nu)``
+    on ``|nu| <= phi`` (DESIGN item 2): the IQC checks and the intersample range LMIs.
+
+    Attributes:
+        name: How messages name it, e.g. ``"x - sin x"``.
+        fn: The function (``Plant.theta``).
+        sector: ``phi -> (lower, upper)`` sector bounds on ``|nu| <= phi``.
+        slope: ``phi -> (lower, upper)`` slope bounds on ``|nu| <= phi``.
+        bound: ``phi -> max |fn(nu)|`` over ``|nu| <= phi``.
+    """
+
+    name: str
+    fn: Callable
+    sector: Callable[[float], tuple[float, float]]
+    slope: Callable[[float], tuple[float, float]]
+    bound: Callable[[float], float]
+
+
+NONLINEARITIES = (
+    Nonlinearity("x - sin x", x_minus_sin_x, pendulum_sector, pendulum_slope, _x_minus_sin_x_bound),
+)
+"""The plant nonlinearities whose facts are known (one row each)."""
+
+
+def nonlinearity_facts(theta: Callable) -> Nonlinearity | None:
+    """The row of :data:`NONLINEARITIES` for the function ``theta``, or None if unknown."""
+    return next((row for row in NONLINEARITIES if row.fn is theta), None)
 
 
 PROFILES = ("sound", "paper")

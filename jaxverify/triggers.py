@@ -158,6 +158,22 @@ def sq_norm(v, M):
     return jnp.einsum("...i,...ij,...j->...", v, M, v)
 
 
+def discounted_margin(trigger, x, x_hat):
+    """``eps1 ||x||^2_Xi1 + eps2 ||x_hat||^2_Xi1 - ||x - x_hat||^2_Xi2``: ``beta`` of (as2) and
+    ``S`` of (st3) share this form (``x* = 0``)."""
+    return (trigger.eps1 * sq_norm(x, trigger.Xi1) + trigger.eps2 * sq_norm(x_hat, trigger.Xi1)
+            - sq_norm(x - x_hat, trigger.Xi2))
+
+
+def _check_weights_xi(trigger) -> None:
+    """``eps1, eps2`` in [0, 1] and ``Xi1, Xi2`` symmetric positive definite of one shape."""
+    _check_range("eps1", trigger.eps1, 0.0, 1.0)
+    _check_range("eps2", trigger.eps2, 0.0, 1.0)
+    _check_spd("Xi1", trigger.Xi1)
+    _check_spd("Xi2", trigger.Xi2)
+    _check_same_shape("Xi1", trigger.Xi1, "Xi2", trigger.Xi2)
+
+
 @pytree_dataclass
 class Periodic:
     """Time-triggered sampling: transmit at ``k = 0, vartheta, 2 vartheta, ...``.
@@ -209,8 +225,7 @@ class DynamicEventTrigger:
             )
         _fields_to_leaves(self, ("vartheta", "eps1", "eps2", "mu", "g", "Xi1", "Xi2", "alpha0"))
         _check_vartheta(self.vartheta)
-        _check_range("eps1", self.eps1, 0.0, 1.0)
-        _check_range("eps2", self.eps2, 0.0, 1.0)
+        _check_weights_xi(self)
         _check_range("mu", self.mu, 0.0, 1.0, hi_open=True)
         _check_nonneg("g", self.g)
         _check_nonneg("alpha0", self.alpha0)
@@ -223,9 +238,6 @@ class DynamicEventTrigger:
                     f"expected g with 1 - mu - 1/g >= 0 (Remark 1), i.e. g >= 1/(1 - mu) = "
                     f"{_fmt(1.0 / (1.0 - mu))} for mu = {_fmt(mu)}; got g = {_fmt(g)}"
                 )
-        _check_spd("Xi1", self.Xi1)
-        _check_spd("Xi2", self.Xi2)
-        _check_same_shape("Xi1", self.Xi1, "Xi2", self.Xi2)
 
     @property
     def n(self) -> int:
@@ -233,11 +245,7 @@ class DynamicEventTrigger:
 
     def beta(self, x, x_hat):
         """``beta`` of (as2) at state ``x`` with last transmitted state ``x_hat`` (``x* = 0``)."""
-        return (
-            self.eps1 * sq_norm(x, self.Xi1)
-            + self.eps2 * sq_norm(x_hat, self.Xi1)
-            - sq_norm(x - x_hat, self.Xi2)
-        )
+        return discounted_margin(self, x, x_hat)
 
     def beta_reset(self, x):
         """``beta`` of (as2) right after a transmission (``e = 0``): ``(eps1 + eps2)||x||^2_Xi1``."""
@@ -269,11 +277,7 @@ class SelfTrigger:
             raise SettingError(f"expected s_max an integer >= 1, got {self.s_max}")
         object.__setattr__(self, "s_max", int(self.s_max))
         _fields_to_leaves(self, ("eps1", "eps2", "Xi1", "Xi2"))
-        _check_range("eps1", self.eps1, 0.0, 1.0)
-        _check_range("eps2", self.eps2, 0.0, 1.0)
-        _check_spd("Xi1", self.Xi1)
-        _check_spd("Xi2", self.Xi2)
-        _check_same_shape("Xi1", self.Xi1, "Xi2", self.Xi2)
+        _check_weights_xi(self)
 
     @property
     def n(self) -> int:
@@ -284,14 +288,7 @@ class SelfTrigger:
 
         Equal to ``eps1||x_pred||^2_Xi1 + eps2||x_hat||^2_Xi1 - ||x_pred - x_hat||^2_Xi2``.
         """
-        return (
-            self.eps1 * sq_norm(x_pred, self.Xi1)
-            + self.eps2 * sq_norm(x_hat, self.Xi1)
-            - sq_norm(x_pred - x_hat, self.Xi2)
-        )
-
-
-Trigger = Periodic | DynamicEventTrigger | SelfTrigger
+        return discounted_margin(self, x_pred, x_hat)
 
 
 def with_vartheta(trigger, vartheta):

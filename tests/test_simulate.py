@@ -12,7 +12,7 @@ from jaxverify.errors import SettingError, ShapeError
 from jaxverify.network import find_pendulum_weights, load_weights, network_from_weights
 from jaxverify.simulate import Summary, Trajectory, rollout, rollout_batch
 from jaxverify.triggers import DynamicEventTrigger, Periodic, SelfTrigger, with_vartheta
-from numpy_reference import reference
+from tests.numpy_reference import reference
 
 TRAJ_TOL = 1e-12  # float64: states (order 1), inputs and omega against the NumPy reference
 ALPHA_RTOL = 1e-12  # alpha: relative on top of TRAJ_TOL

@@ -1,22 +1,27 @@
-"""LMI certificates: the time-triggered baseline, Theorem 1 (event-triggered), objectives.
+"""LMI certificates: the time-triggered baseline, Theorem 1 (event-triggered), Theorem 2
+(self-triggered), their objectives and the search over delta_rho.
 
 ``certify_*`` functions return a :class:`Certificate`; ``build_*`` return the assembled
 :class:`Problem` (variables and LMIs as JAX functions) for :func:`solve_problem`.
-The self-triggered certificate (Theorem 2) lives in :mod:`jaxverify.certificates.self_triggered`.
 """
 
-from jaxverify.certificates._assemble import Problem
-from jaxverify.certificates._result import Certificate, Ellipsoid, SolveResult, Status
-from jaxverify.certificates._sdp import LMI, SolverOptions, VariableSpec, solve
 from jaxverify.certificates.event_triggered import build_event_triggered, certify_event_triggered
-from jaxverify.certificates.roa import (
-    RoASearch, largest_certified_roa, logdet_mm, minimise_weighted_trace, solve_problem,
+from jaxverify.certificates.objectives import logdet_mm, minimise_weighted_trace, solve_problem
+from jaxverify.certificates.problem import Problem
+from jaxverify.certificates.result import Certificate, Ellipsoid, certificate_summary
+from jaxverify.certificates.schemes import (
+    CERTIFY, SCHEMES, filter_profile, loop_from_settings, scheme_of, trigger_from_certificate,
 )
+from jaxverify.certificates.search import RoASearch, largest_certified_roa
+from jaxverify.certificates.self_triggered import build_self_triggered, certify_self_triggered
 from jaxverify.certificates.time_triggered import build_time_triggered, certify_time_triggered
+from jaxverify.sdp import LMI, SolveResult, SolverOptions, Status, VariableSpec, solve
 
 __all__ = [
-    "Problem", "Certificate", "Ellipsoid", "SolveResult", "Status", "LMI", "SolverOptions",
-    "VariableSpec", "solve", "build_event_triggered", "certify_event_triggered", "RoASearch",
-    "largest_certified_roa", "logdet_mm", "minimise_weighted_trace", "solve_problem",
-    "build_time_triggered", "certify_time_triggered",
+    "build_event_triggered", "certify_event_triggered", "logdet_mm", "minimise_weighted_trace",
+    "solve_problem", "Problem", "Certificate", "Ellipsoid", "certificate_summary", "CERTIFY",
+    "SCHEMES", "filter_profile", "loop_from_settings", "scheme_of", "trigger_from_certificate",
+    "RoASearch", "largest_certified_roa", "build_self_triggered", "certify_self_triggered",
+    "build_time_triggered", "certify_time_triggered", "LMI", "SolveResult", "SolverOptions",
+    "Status", "VariableSpec", "solve",
 ]

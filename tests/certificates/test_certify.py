@@ -13,18 +13,13 @@ import jax
 import numpy as np
 import pytest
 
-from jaxverify.certificates import _assemble as asm
-from jaxverify.certificates._result import Certificate, Status
-from jaxverify.certificates._sdp import SolverOptions
-from jaxverify.certificates.event_triggered import (
-    build_event_triggered,
-    certify_event_triggered,
-)
-from jaxverify.certificates.roa import solve_problem
-from jaxverify.certificates.time_triggered import (
-    build_time_triggered,
-    certify_time_triggered,
-)
+from tests.helpers import lqr_weights
+from jaxverify.certificates import validity
+from jaxverify.certificates import Certificate, Status
+from jaxverify.sdp import SolverOptions
+from jaxverify.certificates import build_event_triggered, certify_event_triggered
+from jaxverify.certificates import solve_problem
+from jaxverify.certificates import build_time_triggered, certify_time_triggered
 from jaxverify.errors import SettingError, SolverError, UnsoundSettingError
 from jaxverify.systems import pendulum
 
@@ -53,7 +48,6 @@ def _assert_verified(cert: Certificate) -> None:
 
 @pytest.fixture(scope="module")
 def etc_sound():
-    from conftest import lqr_weights
 
     from jaxverify.network import network_from_weights
 
@@ -84,7 +78,6 @@ def test_xi_ratio_saves_transmissions_and_stays_verified(etc_sound):
     each certified ellipse, at vartheta = 1, the trigger of the certificate without the
     constraint fires at almost every check (the trace objective makes Xi_2 >> Xi_1), the one
     with it at fewer than half as many; every trajectory converges."""
-    from conftest import lqr_weights
 
     from jaxverify.network import network_from_weights
     from jaxverify.simulate import rollout_batch
@@ -140,7 +133,7 @@ def test_paper_profile_lists_every_choice(lqr_net_sat):
     text = "\n".join(prob.unsound_reasons)
     for fragment in ("delta_sigma = 0.97", "radius rule", "vartheta_max = 5 only",
                      "saturation u_max=0.7 not modelled", "R_9, R_10 as printed",
-                     asm.GAP_INTERSAMPLE, "off-by-one IQC filter"):
+                     validity.GAP_INTERSAMPLE, "off-by-one IQC filter"):
         assert fragment in text, (fragment, text)
     assert prob.settings["saturation"] == "ignored" and prob.settings["a"] == 8
     assert prob.settings["iqc"][0]["filter"] == "sector"
@@ -274,10 +267,10 @@ def test_intersample_bounds_are_sound():
     """|nu(theta + i)| <= |C A^i x| + r_i for every held input and omega within their bounds."""
     loop = pendulum()
     plant = loop.plant
-    u_b, w_b = 0.7, asm.omega_bound(plant)
+    u_b, w_b = 0.7, validity.omega_bound(plant)
     assert w_b == pytest.approx(0.73 - math.sin(0.73))
     steps = 5
-    rows, bounds = asm.intersample_bounds(plant, steps, u_b, w_b)
+    rows, bounds = validity.intersample_bounds(plant, steps, u_b, w_b)
     r = plant.nu_bound - bounds[:, 0]
     assert r[0] == 0.0 and r[1] == 0.0 and np.all(np.diff(r[1:]) > 0)
     A, B, F, C = (np.asarray(getattr(plant, k)) for k in ("A_Gamma", "B_Gamma", "F_Gamma",
@@ -301,7 +294,7 @@ def test_omega_bound_unknown_nonlinearity_is_a_reason(lqr_net):
     loop = dataclasses.replace(loop, plant=plant)
     prob = build_event_triggered(loop, lqr_net, delta_rho=DELTA_RHO, **ETC)
     text = "\n".join(prob.unsound_reasons)
-    assert asm.GAP_INTERSAMPLE in text and "not checked" in text
+    assert validity.GAP_INTERSAMPLE in text and "not checked" in text
 
 
 def _variant(net, output_scale):

@@ -1,8 +1,8 @@
 """Theorem 1 (ma1) against the proof, evaluated on simulated trajectories.
 
-The trajectories are simulated in NumPy by :func:`jaxverify.diagnose.simulate`, from (sys), (fil)
+The trajectories are simulated in NumPy by :func:`jaxverify.validation.proof_trace.simulate`, from (sys), (fil)
 and (dnn) directly (not from ``Loop.A``.. nor from the module under test). zeta(k) is built from
-its definition in the proof (:func:`jaxverify.diagnose.zeta`, shared with the proof trace),
+its definition in the proof (:func:`jaxverify.validation.proof_trace.zeta`, shared with the proof trace),
 and every identity of (81), (82)-(87), (as2), (dnnqc) is checked by evaluating the quantities the
 proof names (V, H_1, H_2, H_3 from chi_1, chi_2, y; beta; r; p, m) along the trajectory.
 """
@@ -12,14 +12,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxverify import diagnose
-from jaxverify.certificates.event_triggered import (
-    LMI_SENSE, Theorem1Structure, decision_shapes, lmi_sense, range_lmi, region_lmis,
-    theorem1_blocks, theorem1_lmis, theorem1_lmis_over_range, time_triggered_lmi,
+from jaxverify.certificates.theorem1 import (
+    Theorem1Structure, decision_shapes, theorem1_blocks, theorem1_lmis,
 )
-from jaxverify.diagnose import omega_wirtinger, sq, wirtinger_rhs, y, zeta
+from jaxverify.certificates.time_triggered import decision_shapes as tt_shapes
+from jaxverify.certificates.time_triggered import time_triggered_lmi
+from jaxverify.certificates.validity import range_lmi, region_lmis
+from jaxverify.validation import proof_trace
+from jaxverify.validation.proof_trace import omega_wirtinger, sq, wirtinger_rhs, y, zeta
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.systems import pendulum
+from tests.helpers import random_instance, random_variables, small_net, spd
 
 IDENTITY = 1e-9  # relative tolerance of an exact identity evaluated in float64
 SYMMETRY = 1e-12
@@ -33,34 +36,16 @@ def _np(x):
     return np.asarray(x, dtype=np.float64)
 
 
-def small_net(rng, widths=(4, 3), n=2, m=1, scale=1.2):
-    sizes = (n, *widths, m)
-    return [rng.normal(size=(sizes[i + 1], sizes[i])) * scale / np.sqrt(sizes[i]) for i in range(len(sizes) - 1)]
-
-
 def simulate(loop, weights, x0, xi0, kq, theta_j, vartheta, extra=2):
     """ZOH from k_q on: u(k) = pi(x(k_q)) for k >= k_q (pi(x(k)) before k_q); one window."""
-    tr = diagnose.simulate(loop, weights, (np.tanh,) * (len(weights) - 1), x0, xi0,
+    tr = proof_trace.simulate(loop, weights, (np.tanh,) * (len(weights) - 1), x0, xi0,
                            theta_j + vartheta + extra, lambda k, x, x_hat, st: (k <= kq, st))
     tr.update(kq=kq, tj=theta_j, tj1=theta_j + vartheta, vartheta=vartheta)
     return tr
 
 
-def spd(rng, k, scale=1.0):
-    A = rng.normal(size=(k, k))
-    return scale * (A @ A.T / k + 0.1 * np.eye(k))
-
-
-def random_d(rng, struct, scheme="event_triggered"):
-    d = {}
-    for name, (shape, kind) in decision_shapes(struct, scheme).items():
-        if kind == "pd":
-            d[name] = spd(rng, shape[0])
-        elif kind == "nonneg":
-            d[name] = rng.uniform(0.1, 2.0, size=shape)
-        else:
-            d[name] = rng.normal(size=shape)
-    return d
+def random_d(rng, struct, shapes=decision_shapes):
+    return random_variables(rng, shapes(struct))
 
 
 def chi(tr, k):
@@ -174,7 +159,7 @@ def test_delta_H2_H3_81_and_looped(setup):
 @window
 def test_Q_is_beta_as2(setup):
     """zeta(k)^T Q zeta(k) = beta(theta_j) of (as2), e(theta_j) = x(theta_j) - x(k_q)."""
-    from jaxverify.certificates.event_triggered import q_matrix
+    from jaxverify.certificates.theorem1 import q_matrix
 
     tr, s, rng = setup["tr"], setup["struct"], setup["rng"]
     Xi1, Xi2 = spd(rng, 2), spd(rng, 2)
@@ -194,7 +179,7 @@ def valid_sector(tr):
 def test_lemma1_sector_qc_85(setup):
     """(85): zeta^T G_3^T M_DNN G_3 zeta >= 0 with the visited-range sector of tanh; an invalid
     sector (rho = sigma = 1.2) gives a negative value (control)."""
-    from jaxverify.certificates.event_triggered import m_dnn
+    from jaxverify.certificates.structure import m_dnn
 
     tr, b, s, rng = setup["tr"], setup["blocks"], setup["struct"], setup["rng"]
     rho, sigma = valid_sector(tr)
@@ -303,7 +288,7 @@ def test_dimensions_paper_net(x64):
     s = Theorem1Structure.from_loop(loop, weights)
     assert (s.z, s.a, s.w, s.nbar, s.size) == (3, 64, 1, 78, 82)
     d = random_d(rng, s)
-    d.update(random_d(rng, s, "time_triggered"))
+    d.update(random_d(rng, s, tt_shapes))
     lmis = jax.jit(lambda dd: _all_lmis(dd, s, loop, weights))(d)
     shapes = {"ma1_i1": 82, "ma1_i2": 82, "region_1": 4, "region_32": 4, "range": 4, "time_triggered": 68}
     assert len(lmis) == 2 + 32 + 1 + 1
@@ -312,7 +297,6 @@ def test_dimensions_paper_net(x64):
         if name in shapes:
             assert F.shape == (shapes[name],) * 2, name
         assert np.max(np.abs(F - F.T)) <= SYMMETRY * max(1.0, np.max(np.abs(F))), name
-        assert lmi_sense(name) == ("< 0" if name.startswith(("ma1", "time")) else ">= 0")
 
 
 def _all_lmis(d, s, loop, weights, profile="sound"):
@@ -351,7 +335,7 @@ def test_time_triggered_identity(x64, seed):
     weights = small_net(rng)
     s = Theorem1Structure.from_loop(loop, weights)
     tr = simulate(loop, weights, rng.uniform(-0.5, 0.5, 2), rng.normal(size=1), kq=10**6, theta_j=0, vartheta=6)
-    d = random_d(rng, s, "time_triggered")
+    d = random_d(rng, s, tt_shapes)
     rho, sigma = valid_sector(tr)
     F = _np(time_triggered_lmi(d, s, loop, weights, rho, sigma)["time_triggered"])
     lam_full = np.repeat(d["lam"], s.blocks)
@@ -389,25 +373,26 @@ def test_region_and_range_lmis_are_tight(x64):
     assert np.linalg.eigvalsh(_np(range_lmi({"P": P}, s, loop.plant.C_Gamma, 0.99 * nu_bar)["range"])).min() < 0
 
 
-def test_over_range_and_jit(x64):
+def test_ma1_is_affine_in_vartheta_jitted(x64):
+    """(ma1) at the midpoint of [1, 5] is the mean of its ends (why imposing it at both ends
+    covers the range, DESIGN item 3); the jitted function agrees with the direct call."""
     rng = np.random.default_rng(5)
     loop = pendulum()
     weights = small_net(rng)
     s = Theorem1Structure.from_loop(loop, weights)
     d = random_d(rng, s)
-    over_range = jax.jit(theorem1_lmis_over_range, static_argnames=("struct", "varthetas", "profile"))
-    both = over_range(d, s, loop, weights, 0.4, 1.0, EPS1, EPS2, varthetas=(1, 5))
-    assert set(both) == {"ma1_i1[vartheta=1]", "ma1_i2[vartheta=1]", "ma1_i1[vartheta=5]", "ma1_i2[vartheta=5]"}
-    out = _jit_lmis(d, s, loop, weights, 0.4, 1.0, EPS1, EPS2, 5.0, profile="sound")
-    np.testing.assert_allclose(_np(out["ma1_i1"]), _np(both["ma1_i1[vartheta=5]"]), atol=1e-12)
+    at = {vt: _jit_lmis(d, s, loop, weights, 0.4, 1.0, EPS1, EPS2, vt, profile="sound")
+          for vt in (1.0, 3.0, 5.0)}
+    for name in ("ma1_i1", "ma1_i2"):
+        ends = 0.5 * (_np(at[1.0][name]) + _np(at[5.0][name]))
+        scale = max(1.0, np.abs(ends).max())
+        np.testing.assert_allclose(_np(at[3.0][name]), ends, atol=1e-12 * scale)
+    direct = theorem1_lmis(d, s, loop, weights, 0.4, 1.0, EPS1, EPS2, 5.0, profile="sound")
+    np.testing.assert_allclose(_np(at[5.0]["ma1_i1"]), _np(direct["ma1_i1"]), atol=1e-12)
 
 
 def test_errors(x64):
-    rng = np.random.default_rng(0)
-    loop = pendulum()
-    weights = small_net(rng)
-    s = Theorem1Structure.from_loop(loop, weights)
-    d = random_d(rng, s)
+    loop, weights, s, d = random_instance(Theorem1Structure, decision_shapes)
     bad = dict(d, N1=np.zeros((2 * s.n, s.nbar)))
     with pytest.raises(ShapeError, match=r"expected N1 of shape \(21, 4\), got \(4, 21\)"):
         theorem1_lmis(bad, s, loop, weights, 0.4, 1.0, EPS1, EPS2, 3.0)
@@ -419,9 +404,6 @@ def test_errors(x64):
         theorem1_lmis(d, s, loop, weights, 0.4, 1.0, EPS1, EPS2, 3.0, profile="matlab")
     with pytest.raises(ShapeError, match="expected W2 of shape"):
         Theorem1Structure.from_loop(loop, [weights[0], weights[1][:, :2], weights[2]])
-    with pytest.raises(SettingError):
-        lmi_sense("foo")
-    assert set(LMI_SENSE) == {"ma1", "time_triggered", "region", "range", "xi_ratio"}
 
 
 def test_structure_of_the_paper_network(paper_net):

@@ -6,9 +6,10 @@ import jax
 import numpy as np
 import pytest
 
-from jaxverify.certificates._result import Certificate, Ellipsoid, Status
-from jaxverify.certificates.roa import largest_certified_roa
-from jaxverify.cli import EXIT_USAGE, main
+from tests.helpers import lqr_weights, run_cli
+from jaxverify.certificates import Certificate, Ellipsoid, Status
+from jaxverify.certificates import largest_certified_roa
+from jaxverify.cli import EXIT_USAGE
 from jaxverify.errors import SettingError
 from jaxverify.plots import plot_roa
 
@@ -45,16 +46,38 @@ def test_search_without_any_certificate_and_bad_interval():
         largest_certified_roa(fake_certificate, 0.4, 0.1)
 
 
-def test_plot_roa_writes_ellipses_and_region_lines(tmp_path):
+def _lines(ax, label_part):
+    return [ln for ln in ax.get_lines() if label_part in str(ln.get_label())]
+
+
+def test_plot_roa_draws_ellipses_region_and_range_lines(tmp_path):
+    """One ellipse per verified certificate (JSON dicts too), on x^T P1 x = 1; one set of
+    region lines per distinct delta_rho, on |W1_j x| = delta_rho; the range lines at +-phi;
+    the axes hold the largest ellipse; the file is a PNG."""
     W1 = np.random.default_rng(0).normal(size=(6, 2))
-    certs = [fake_certificate(0.2), fake_certificate(0.3), fake_certificate(0.9)]
-    path = plot_roa(certs + [certs[0].to_json_dict()], tmp_path / "roa.png", W1, phi=0.73)
-    assert path.stat().st_size > 10_000
+    certs = [fake_certificate(0.2), fake_certificate(0.3), fake_certificate(0.9)]  # 0.9: none
+    fig = plot_roa(certs + [certs[0].to_json_dict()], tmp_path / "roa.png", W1, phi=0.73)
+    ax, = fig.axes
+    ellipses = _lines(ax, "fake, sound")
+    assert len(ellipses) == 3
+    for line, cert in zip(ellipses, [certs[0], certs[1], certs[0]]):
+        xy = np.asarray(line.get_xydata())
+        P1 = cert.ellipsoid.P1
+        np.testing.assert_allclose(np.einsum("ki,ij,kj->k", xy, P1, xy), 1.0, rtol=1e-9)
+        assert ax.get_xlim()[1] >= np.abs(xy[:, 0]).max() and ax.get_ylim()[1] >= np.abs(xy[:, 1]).max()
+    for delta_rho in (0.2, 0.3):
+        region = _lines(ax, f"= {delta_rho:g}$")
+        assert region, f"no region lines for delta_rho {delta_rho}"
+        xy = np.asarray(region[0].get_xydata())
+        assert np.any(np.isclose(np.abs(xy @ W1.T), delta_rho, rtol=1e-9).all(axis=0))
+    assert not _lines(ax, "= 0.9$")
+    range_lines = [ln for ln in ax.get_lines() if np.allclose(np.abs(ln.get_xdata()), 0.73)]
+    assert len(range_lines) == 2
+    assert (tmp_path / "roa.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.fixture
 def small_weights(tmp_path):
-    from conftest import lqr_weights
 
     from jaxverify.network import network_from_weights, save_weights
 
@@ -64,9 +87,7 @@ def small_weights(tmp_path):
 
 
 def certify(capsys, *argv):
-    code = main(["certify", *argv])
-    out = capsys.readouterr()
-    return code, out.out, out.err
+    return run_cli(capsys, "certify", *argv)
 
 
 def test_cli_single_periodic_json_and_plot(tmp_path, capsys, small_weights):

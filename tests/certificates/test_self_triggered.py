@@ -16,28 +16,25 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from jaxverify.certificates._sdp import SolverOptions
-from jaxverify.certificates._theorem1_blocks import m_dnn
-from jaxverify.certificates.self_triggered import (
-    LMI_SENSE,
+from jaxverify.certificates.structure import m_dnn
+from jaxverify.sdp import SolverOptions
+from jaxverify.certificates import build_self_triggered, certify_self_triggered
+from jaxverify.certificates.theorem2 import (
     Theorem2Structure,
-    build_self_triggered,
-    certify_self_triggered,
     decision_shapes,
-    lmi_sense,
-    range_lmi,
-    region_lmis,
     s_matrix,
     theorem2_blocks,
     theorem2_lmis,
     theorem2_parts,
-    variable_spec,
     xi_tilde,
 )
+from jaxverify.certificates.validity import range_lmi, region_lmis
+from jaxverify.sdp import spec_from_shapes
 from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
 from jaxverify.network import network_from_weights
 from jaxverify.systems import pendulum
 from jaxverify.triggers import SelfTrigger
+from tests.helpers import random_instance, random_variables, small_net, spd
 
 IDENTITY = 1e-9  # relative tolerance of an exact identity evaluated in float64
 SYMMETRY = 1e-12
@@ -50,11 +47,6 @@ SCHEDULES = [(1, 3, 5, 2), (4, 1, 6), (10, 2), (2, 7, 1)]
 
 def _np(x):
     return np.asarray(x, dtype=np.float64)
-
-
-def small_net(rng, widths=(4, 3), n=2, m=1, scale=1.2):
-    sizes = (n, *widths, m)
-    return [rng.normal(size=(sizes[i + 1], sizes[i])) * scale / np.sqrt(sizes[i]) for i in range(len(sizes) - 1)]
 
 
 def net_forward(weights, x, u_max=None):
@@ -172,21 +164,8 @@ def sq(v, M):
     return float(v @ M @ v)
 
 
-def spd(rng, k, scale=1.0):
-    A = rng.normal(size=(k, k))
-    return scale * (A @ A.T / k + 0.1 * np.eye(k))
-
-
 def random_d(rng, struct):
-    d = {}
-    for name, (shape, kind) in decision_shapes(struct).items():
-        if kind == "pd":
-            d[name] = spd(rng, shape[0])
-        elif kind in ("nonneg", "pos"):
-            d[name] = rng.uniform(0.1, 2.0, size=shape)
-        else:
-            d[name] = rng.normal(size=shape)
-    return d
+    return random_variables(rng, decision_shapes(struct))
 
 
 def chi(tr, kq, kq1, k):
@@ -548,7 +527,7 @@ def _all_lmis(d, s, loop, weights, profile="sound"):
 @pytest.mark.parametrize("profile, with_sector", [("sound", True), ("paper", False)])
 def test_affine_in_decision_variables(x64, profile, with_sector):
     """F(a d1 + (1-a) d2) = a F(d1) + (1-a) F(d2) and F(d1 + d2) = F(d1) + F(d2) - F(0) at random
-    points (the compiler's jacfwd linearisation is checked against direct evaluation in _sdp)."""
+    points (the compiler's jacfwd linearisation is checked against direct evaluation in tests/sdp)."""
     rng = np.random.default_rng(3)
     loop = pendulum(with_sector=with_sector)
     weights = small_net(rng)
@@ -594,16 +573,11 @@ def test_dimensions_paper_net(x64, request):
             if name in shapes:
                 assert F.shape == (shapes[name],) * 2, name
             assert np.max(np.abs(F - F.T)) <= SYMMETRY * max(1.0, np.max(np.abs(F))), name
-            assert lmi_sense(name) == ("< 0" if name.startswith("ma2") else ">= 0")
-    assert variable_spec(s).names == tuple(decision_shapes(s))
+    assert spec_from_shapes(decision_shapes(s)).names == tuple(decision_shapes(s))
 
 
 def test_errors(x64):
-    rng = np.random.default_rng(0)
-    loop = pendulum()
-    weights = small_net(rng)
-    s = Theorem2Structure.from_loop(loop, weights)
-    d = random_d(rng, s)
+    loop, weights, s, d = random_instance(Theorem2Structure, decision_shapes)
     with pytest.raises(ShapeError, match=r"expected N1 of shape \(19, 4\), got \(4, 19\)"):
         theorem2_lmis(dict(d, N1=np.zeros((4, 19))), s, loop, weights, 0.4, 1.0, EPS1, EPS2, 3)
     with pytest.raises(ShapeError, match="lam1"):
@@ -618,9 +592,6 @@ def test_errors(x64):
         theorem2_lmis(d, s, loop, weights, 0.4, 1.0, EPS1, EPS2, 3, profile="matlab")
     with pytest.raises(ShapeError, match="expected W2 of shape"):
         Theorem2Structure.from_loop(loop, [weights[0], weights[1][:, :2], weights[2]])
-    with pytest.raises(SettingError):
-        lmi_sense("foo")
-    assert set(LMI_SENSE) == {"ma2", "region", "range", "xi_ratio"}
 
 
 # ---- the certificate ------------------------------------------------------------------------

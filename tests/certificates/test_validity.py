@@ -2,7 +2,7 @@
 
 import jax
 
-from jaxverify.certificates._validity import iqc_check
+from jaxverify.certificates.validity import iqc_check
 from jaxverify.systems import pendulum
 
 

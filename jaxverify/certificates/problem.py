@@ -1,0 +1,306 @@
+"""What every certificate problem shares: the :class:`Problem`, settings checks, the network
+model (local sectors, saturation) and the settings every scheme records (DESIGN.md, Math
+conventions 1-5).
+
+A certificate is built in two steps: the scheme module (``time_triggered``, ``event_triggered``,
+``self_triggered``) assembles a :class:`Problem` (variables, LMIs as JAX functions, settings,
+the reasons why the result would not be a proof), and
+:func:`jaxverify.certificates.objectives.solve_problem` solves it for an objective and returns a
+:class:`~jaxverify.certificates.result.Certificate`. Local validity (region, range and
+intersample LMIs, the IQC check) is in :mod:`jaxverify.certificates.validity`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxverify._pytree import is_concrete
+from jaxverify.bounds import Interval, network_sectors
+from jaxverify.certificates.structure import PROFILES, LoopStructure
+from jaxverify.certificates.validity import iqc_check
+from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
+from jaxverify.sdp.compile import LMI
+from jaxverify.sdp.solve import SolverOptions, require_solvers
+from jaxverify.sdp.variables import VariableSpec
+
+OBJECTIVES = ("trace", "logdet")
+SATURATION_MODES = ("model", "ignore")
+
+
+def default_options(options: SolverOptions | None) -> SolverOptions:
+    """``options``, or ``SolverOptions()`` (the built-in IPM alone, the same for every scheme)
+    when None."""
+    return SolverOptions() if options is None else options
+
+
+def check_real(name: str, value: Any, *, lo: float | None = None, hi: float | None = None,
+               strict_lo: bool = False) -> float:
+    """``float(value)``, finite and in range, else :class:`SettingError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SettingError(f"expected {name} a real number, got {value!r}")
+    value = float(value)
+    below = lo is not None and (value <= lo if strict_lo else value < lo)
+    if not math.isfinite(value) or below or (hi is not None and value > hi):
+        rng = f"{'(' if strict_lo else '['}{lo if lo is not None else '-inf'}, " \
+              f"{hi if hi is not None else 'inf'}]"
+        raise SettingError(f"expected {name} finite and in {rng}, got {value!r}")
+    return value
+
+
+def xi_ratio_lmis(xi_ratio: Any) -> list[LMI]:
+    """``[Xi_1 - xi_ratio Xi_2 >= 0]`` (nonstrict, named ``xi_ratio``), or ``[]`` for None.
+
+    Not part of Theorems 1 and 2: an extra constraint on the trigger matrices, so a
+    certificate with it is as sound as one without. The trace objective leaves Xi free, and
+    both (ma1) and (ma2) gain from a large Xi_2 and a small Xi_1, so without it the solver
+    returns a trigger whose ``beta`` (as2) / ``S`` (st3) is negative as soon as the error is
+    not zero: a transmission at every check. ``xi_ratio = 1`` weights the error no more than
+    the state."""
+    if xi_ratio is None:
+        return []
+    c = check_real("xi_ratio", xi_ratio, lo=0.0, strict_lo=True)
+    return [LMI("xi_ratio", lambda v: v["Xi1"] - c * v["Xi2"], False, ">=0")]
+
+
+def check_vartheta(name: str, value: Any) -> int:
+    """An integer sampling interval ``>= 1`` (Section 3.1: ``vartheta in N_{>=1}``)."""
+    v = check_real(name, value, lo=1.0)
+    if v != int(v):
+        raise SettingError(f"expected {name} an integer >= 1 (a number of steps), got {value!r}")
+    return int(v)
+
+
+def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: str,
+                 saturation: str, options: Any) -> tuple[float, float | None]:
+    """Checks the settings every scheme has; returns ``(delta_rho, delta_sigma)`` as floats.
+
+    Raises:
+        SettingError: On a bad profile, objective, saturation mode, delta_rho or delta_sigma.
+        SolverError: If the solver (or its fallback) is not installed.
+    """
+    if profile not in PROFILES:
+        raise SettingError(f"expected profile in {PROFILES}, got {profile!r}")
+    if objective not in OBJECTIVES:
+        raise SettingError(f"expected objective in {OBJECTIVES}, got {objective!r}")
+    if saturation not in SATURATION_MODES:
+        raise SettingError(f"expected saturation in {SATURATION_MODES}, got {saturation!r}")
+    dr = check_real("delta_rho", delta_rho, lo=0.0, strict_lo=True)
+    ds = None if delta_sigma is None else check_real("delta_sigma", delta_sigma, lo=0.0,
+                                                     strict_lo=True)
+    require_solvers(options)
+    return dr, ds
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class NetworkModel:
+    """The network as the LMIs see it: weights, local sectors, region, input bound.
+
+    Attributes:
+        weights: ``(W_1, ..., W_{l+1})``, plus ``I_m`` when the saturation is modelled as one
+            more sector-bounded layer ``m_{l+1} = sat(W_{l+1} m_l)``, ``u = I m_{l+1}``.
+        W1: first-layer weights (the region LMIs).
+        rho, sigma: local sectors of every modelled neuron (hidden, then saturation).
+        p_bar: first-layer pre-activation bounds (``|W_{1,j} x| <= p_bar_j``).
+        u_bound: bound on the applied ``|u_i|`` when the held state is in the region.
+        saturation: ``"modelled"``, ``"ignored"`` or ``"none"`` (the network has no u_max).
+        reasons: why these choices do not give a proof (empty when sound).
+        info: JSON-able facts for ``settings`` (true sigma, the output interval, ...).
+    """
+
+    weights: tuple
+    W1: jax.Array
+    rho: jax.Array
+    sigma: jax.Array
+    p_bar: np.ndarray
+    u_bound: jax.Array
+    saturation: str
+    reasons: tuple[str, ...]
+    info: dict
+
+
+def _facts(x) -> list | None:
+    """``x`` as a JSON-able list when concrete, None under a JAX trace."""
+    return np.asarray(x, np.float64).tolist() if is_concrete(x) else None
+
+
+def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, profile: str,
+                  saturation: str = "model",
+                  sectors: tuple[Any, Any] | None = None) -> NetworkModel:
+    """IBP over ``p_1 in [-delta_rho, delta_rho]`` (``p* = 0``) and the local sectors.
+
+    Sound profile: sigma from the activation; a ``delta_sigma`` above it is used (a wider
+    sector), one below raises. The saturation, if ``net.u_max`` is set and
+    ``saturation="model"``, becomes one more layer with its IBP sector (DESIGN item 5).
+    Paper profile: ``sigma = delta_sigma`` (default 1) for every hidden neuron, IBP with the
+    paper's radius rule, the saturation ignored; each choice is a reason.
+
+    Everything that depends on the weights is jnp: under ``jax.grad`` w.r.t. the weights the
+    model (and every LMI built from it) is differentiable; the checks and facts that need
+    concrete values (``delta_sigma`` against the true sector, the reasons and ``info`` that
+    cite numbers) are then skipped, so a traced model is never a certificate's.
+
+    Args:
+        sectors: ``(rho, sigma)`` for every modelled neuron, replacing the computed ones (tests,
+            negative controls). Sound iff they contain the computed sectors.
+
+    Raises:
+        SettingError: A network with biases. UnsoundSettingError: ``delta_sigma`` too small
+            (sound profile). ShapeError: ``sectors`` of the wrong length.
+    """
+    if net.has_bias:
+        raise SettingError("expected a bias-free network (Section 3.2: p* = 0 at x* = 0), "
+                           "got non-zero biases")
+    a1 = net.widths[0]
+    dtype = jnp.float64  # the LMIs are float64 (callers run this inside jax.enable_x64)
+    box = Interval(jnp.full((a1,), -delta_rho), jnp.full((a1,), delta_rho))
+    ns = network_sectors(net, box, start="preactivation", radius_rule=profile)
+    rho_h, sigma_true = ns.rho.astype(dtype), ns.sigma.astype(dtype)
+    out = ns.intervals[-1]
+    u_bar = jnp.maximum(jnp.abs(out.lower), jnp.abs(out.upper)).astype(dtype)
+    concrete = is_concrete(sigma_true) and is_concrete(u_bar)
+    reasons: list[str] = []
+    info: dict[str, Any] = {
+        "sigma_true_max": float(jnp.max(sigma_true)) if concrete else None,
+        "rho_min": float(jnp.min(rho_h)) if concrete else None, "output_bound": _facts(u_bar)}
+    weights = tuple(jnp.asarray(w).astype(dtype) for w in net.weights)
+    if profile == "sound":
+        if delta_sigma is not None and concrete and np.any(delta_sigma < np.asarray(sigma_true)):
+            raise UnsoundSettingError(
+                f"delta_sigma = {delta_sigma:g} is below the activation's sector bound "
+                f"{info['sigma_true_max']:g} on the region (DESIGN.md item 1); expected "
+                f"delta_sigma >= {info['sigma_true_max']:g}, or leave delta_sigma unset, or use "
+                f"profile='paper'")
+        sigma_h = sigma_true if delta_sigma is None else jnp.full_like(sigma_true, delta_sigma)
+        rho, sigma = rho_h, sigma_h
+        if net.u_max is None:
+            mode = "none"
+        elif saturation == "model":
+            mode = "modelled"
+            weights = weights + (jnp.eye(net.m, dtype=dtype),)
+            rho = jnp.concatenate([rho, ns.output_rho.astype(dtype)])
+            sigma = jnp.concatenate([sigma, ns.output_sigma.astype(dtype)])
+        else:
+            mode = "ignored"
+            reasons.append(f"input saturation u_max={net.u_max:g} not modelled: the LMIs assume "
+                           f"u = W_(l+1) m_l (saturation='ignore', DESIGN item 5)")
+    else:
+        ds = 1.0 if delta_sigma is None else delta_sigma
+        sigma_h = jnp.full_like(sigma_true, ds)
+        note = (f", below the activation's bound {info['sigma_true_max']:g}"
+                if concrete and np.any(ds < np.asarray(sigma_true)) else "")
+        reasons.append(f"paper profile: sigma = delta_sigma = {ds:g} for every neuron, not "
+                       f"computed from the activation{note} (DESIGN item 1)")
+        reasons.append("paper profile: IBP with the paper's radius rule |W r| for layers >= 2, "
+                       "which may not contain the pre-activations")
+        swapped = np.asarray(rho_h > sigma_h) if is_concrete(rho_h) else np.zeros(0, bool)
+        if np.any(swapped):
+            reasons.append(f"paper profile: rho > sigma at {int(swapped.sum())} neurons; the "
+                           f"paper's (dnnqc) then encodes the sector [sigma, rho]")
+        rho, sigma = jnp.minimum(rho_h, sigma_h), jnp.maximum(rho_h, sigma_h)  # same M_DNN
+        mode = "none" if net.u_max is None else "ignored"
+        if net.u_max is not None:
+            reasons.append(f"paper profile: input saturation u_max={net.u_max:g} not modelled "
+                           f"(DESIGN item 5)")
+    if sectors is not None:
+        rho_o, sigma_o = (jnp.broadcast_to(jnp.asarray(s, dtype), rho.shape) for s in sectors)
+        if not (is_concrete(rho) and np.all(np.asarray(rho_o) <= np.asarray(rho))
+                and np.all(np.asarray(sigma_o) >= np.asarray(sigma))):
+            reasons.append("caller-supplied sectors do not contain the computed local sectors")
+        rho, sigma = rho_o, sigma_o
+        info["sectors"] = "caller"
+    u_bound = u_bar if net.u_max is None else jnp.minimum(u_bar, net.u_max)
+    info.update(saturation=mode, u_bound=_facts(u_bound), a=int(rho.size))
+    return NetworkModel(weights, weights[0], rho, sigma, np.full(a1, float(delta_rho)), u_bound,
+                        mode, tuple(reasons), info)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Setup:
+    """What every scheme derives from ``(loop, net)`` before writing its LMIs.
+
+    Attributes:
+        model: the :class:`NetworkModel`.
+        struct: the scheme's structure of ``loop`` and ``model.weights``.
+        weights, rho, sigma: JAX arrays for the LMI functions.
+        iqc_info: the IQC blocks' parameters (for ``settings``).
+        reasons: the model's and the IQC check's reasons.
+    """
+
+    model: NetworkModel
+    struct: LoopStructure
+    weights: tuple
+    rho: Any
+    sigma: Any
+    iqc_info: dict
+    reasons: tuple[str, ...]
+
+
+def setup(loop: Any, net: Any, structure: type[LoopStructure], *, delta_rho: float,
+          delta_sigma: float | None, profile: str, saturation: str = "model",
+          sectors: tuple[Any, Any] | None = None) -> Setup:
+    """:func:`check_sizes`, :func:`network_model`, the scheme's ``structure`` (a
+    :class:`~jaxverify.certificates.structure.LoopStructure` class) and :func:`iqc_check`."""
+    check_sizes(loop, net)
+    model = network_model(net, delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
+                          saturation=saturation, sectors=sectors)
+    iqc_info, iqc_reasons = iqc_check(loop)
+    return Setup(model, structure.from_loop(loop, model.weights),
+                 tuple(jnp.asarray(w) for w in model.weights), jnp.asarray(model.rho),
+                 jnp.asarray(model.sigma), iqc_info, model.reasons + iqc_reasons)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Problem:
+    """An assembled certificate problem, ready for :func:`~jaxverify.certificates.objectives.solve_problem`.
+
+    Attributes:
+        scheme: ``"time_triggered"``, ``"event_triggered"``, ...
+        profile: ``"sound"`` or ``"paper"``.
+        spec: the decision variables.
+        lmis: every constraint (JAX functions, affine in the variables).
+        n: plant state size (``P_1`` is the upper-left ``n x n`` block of ``P``).
+        settings: JSON-able settings that rebuild the problem.
+        unsound_reasons: why a verified result would not be a proof (empty when sound).
+    """
+
+    scheme: str
+    profile: str
+    spec: VariableSpec
+    lmis: tuple[LMI, ...]
+    n: int
+    settings: Mapping[str, Any]
+    unsound_reasons: tuple[str, ...]
+
+    def lmi_names(self) -> list[str]:
+        """Names of the constraints, in order."""
+        return [lmi.name for lmi in self.lmis]
+
+
+def base_settings(loop: Any, net: Any, model: NetworkModel, *, scheme: str, profile: str,
+                  delta_rho: float, delta_sigma: float | None, objective: str, options: Any,
+                  weights_path: Any, iqc_info: Mapping[str, Any]) -> dict:
+    """The settings every scheme records (see :class:`Problem`)."""
+    return {
+        "scheme": scheme, "profile": profile, "n": int(loop.n), "z": int(loop.z),
+        "delta_rho": delta_rho, "delta_sigma": delta_sigma,
+        "sigma_used_max": float(np.max(model.sigma)) if is_concrete(model.sigma) else None,
+        "objective": objective,
+        "u_max": net.u_max, "activation": net.activation, "widths": list(net.widths),
+        "weights": None if weights_path is None else str(weights_path),
+        "phi": loop.plant.nu_bound, "solver": options.solver, "fallback": options.fallback,
+        "eps_margin": options.eps, **iqc_info, **model.info,
+    }
+
+
+def check_sizes(loop: Any, net: Any) -> None:
+    """The network maps ``x in R^n`` to ``u in R^m`` of the loop."""
+    if net.n != loop.n or net.m != loop.plant.m:
+        raise ShapeError(f"expected a network R^{loop.n} -> R^{loop.plant.m}, got "
+                         f"R^{net.n} -> R^{net.m}")

@@ -1,0 +1,295 @@
+"""``jaxverify certify``: the certificate SDP from the command line (see :mod:`jaxverify.cli`).
+
+Single run: prints one table row and the reasons why the result is not sound, writes the
+certificate JSON. ``--grid NAME=V1,V2`` (repeatable): the product of the values, one progress
+line and one JSON line per point as it finishes (a crash keeps what finished); a setting error
+at one point is recorded for that point and the exit code is 2. ``--search-delta-rho LO,HI``:
+:func:`~jaxverify.certificates.largest_certified_roa`, one JSON line per evaluation and a
+final ``{"kind": "search", ...}`` line.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from jaxverify.cli._common import EXIT_USAGE, WEIGHTS_HELP, CLIError, load_network, parse_floats
+from jaxverify.errors import JaxVerifyError
+
+GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2",
+              "s_max", "xi_ratio")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "certify",
+        help="compute an LMI certificate (ellipsoidal RoA) for periodic / event- / self-triggered",
+        description="Solve the certificate SDP for the pendulum loop (Theorem 1 for etc, Theorem 2 "
+                    "for stc, Yin et al. 2022 for periodic) and report the certified ellipsoid.",
+    )
+    p.add_argument("--scheme", choices=("periodic", "etc", "stc"), default="etc",
+                   help="periodic: sampling at every step (baseline); etc: Theorem 1; stc: Theorem 2")
+    p.add_argument("--profile", choices=("sound", "paper"), default="sound",
+                   help="sound (DESIGN.md conventions) or the paper's choices (sound=False)")
+    p.add_argument("--delta-rho", type=float, default=0.35,
+                   help="first-layer pre-activation box |p1| <= delta_rho")
+    p.add_argument("--delta-sigma", type=float, default=None,
+                   help="upper sector bound (sound: >= the activation's, default computed; "
+                        "paper: used as given, default 1)")
+    p.add_argument("--vartheta-min", type=int, default=1, help="smallest sampling interval (etc)")
+    p.add_argument("--vartheta-max", type=int, default=5, help="largest sampling interval (etc)")
+    p.add_argument("--eps1", type=float, default=None,
+                   help="epsilon_1 (default 0.003 for etc, 0.8 for stc)")
+    p.add_argument("--eps2", type=float, default=None,
+                   help="epsilon_2 (default 0.002 for etc, 0.6 for stc)")
+    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3) (etc)")
+    p.add_argument("--g", type=float, default=500.0, help="g of (asl) (etc)")
+    p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (stc)")
+    p.add_argument("--xi-ratio", type=float, default=None,
+                   help="etc, stc: impose Xi1 >= C Xi2 (without it the trace objective makes "
+                        "the trigger fire at every check)")
+    p.add_argument("--objective", choices=("trace", "logdet"), default="trace",
+                   help="min trace(P1), or max volume by majorization-minimization")
+    p.add_argument("--with-sector", action="store_true",
+                   help="stack the pointwise sector IQC on the off-by-one IQC of the plant")
+    p.add_argument("--weights", default=None,
+                   help=WEIGHTS_HELP)
+    p.add_argument("--umax", type=float, default=0.7,
+                   help="input saturation |u| <= umax (0 or negative: none)")
+    p.add_argument("--saturation", choices=("model", "ignore"), default="model",
+                   help="sound profile: model the saturation as one more sector-bounded layer, or "
+                        "ignore it (recorded as unsound)")
+    p.add_argument("--solver", default="IPM",
+                   help="IPM (built in, default) or a cvxpy solver name (CLARABEL, SCS, ...)")
+    p.add_argument("--fallback", default="none",
+                   help="solver tried if the first fails, e.g. CLARABEL (minutes at the paper's "
+                        "size; default none)")
+    p.add_argument("--solver-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
+                        "chordal_decomposition_enable=false")
+    p.add_argument("--eps-margin", type=float, default=None,
+                   help="margin imposed on strict LMIs in the solve (default 1e-5); the float64 "
+                        "check still only needs 1e-9")
+    p.add_argument("--nonstrict-margin", type=float, default=None,
+                   help="margin imposed on nonstrict LMIs in the solve (default 1e-6)")
+    p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,..",
+                   help=f"sweep a setting (repeatable; the product is run): {', '.join(GRID_NAMES)}")
+    p.add_argument("--search-delta-rho", default=None, metavar="LO,HI",
+                   help="search delta_rho in [LO, HI] for the largest certified ellipsoid")
+    p.add_argument("--search-tol", type=float, default=0.01, help="bracket width of the search")
+    p.add_argument("--json", default=None,
+                   help="single run: the certificate as JSON; --grid / --search: JSON lines, one "
+                        "per finished point (written as each finishes)")
+    p.add_argument("--plot", default=None, help="ellipses and region lines (.png)")
+    p.set_defaults(handler=run)
+
+
+def _parse_grid(items: list[str]) -> list[tuple[str, list[float]]]:
+    out = []
+    for item in items:
+        name, sep, values = item.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in GRID_NAMES:
+            raise CLIError("--grid", f"expected NAME=V1,V2 with NAME in {', '.join(GRID_NAMES)}, "
+                                     f"got {item!r}")
+        if any(name == n for n, _ in out):
+            raise CLIError("--grid", f"expected each name once, got {name!r} twice")
+        out.append((name, parse_floats(values, "--grid")))
+    return out
+
+
+def _parse_solver_opts(items: list[str]) -> dict:
+    """``["tol_feas=1e-8", "presolve_enable=false"]`` -> ``{"tol_feas": 1e-8, ...}``."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise CLIError("--solver-opt", f"expected KEY=VALUE, got {item!r}")
+        low = text.strip().lower()
+        if low in ("true", "false"):
+            value = low == "true"
+        else:
+            try:
+                value = int(text) if low.lstrip("-").isdigit() else float(text)
+            except ValueError:
+                value = text.strip()
+        out[key.strip()] = value
+    return out
+
+
+def run(args) -> int:
+    """``jaxverify certify``: one point, a grid, or a search over delta_rho."""
+    import jax
+
+    import inspect
+
+    from jaxverify.certificates import CERTIFY, certificate_summary
+    from jaxverify.certificates.schemes import DEFAULT_EPS
+    from jaxverify.sdp import SolverOptions
+    from jaxverify.sdp.solve import CLARABEL_TOLERANCES
+    from jaxverify.systems import pendulum
+
+    if args.s_max < 1:
+        raise CLIError("--s-max", f"expected an integer >= 1, got {args.s_max}")
+    grid = _parse_grid(args.grid)
+    search = parse_floats(args.search_delta_rho, "--search-delta-rho") \
+        if args.search_delta_rho else None
+    if search is not None and (len(search) != 2 or not 0 < search[0] < search[1]):
+        raise CLIError("--search-delta-rho", f"expected LO,HI with 0 < LO < HI, got "
+                                             f"{args.search_delta_rho!r}")
+    if search is not None and grid:
+        raise CLIError("--search-delta-rho", "expected either --grid or --search-delta-rho, "
+                                             "not both")
+    fn = CERTIFY[args.scheme]
+    accepted = set(inspect.signature(fn).parameters)
+    for name, _ in grid:
+        if name not in accepted:
+            raise CLIError("--grid", f"{name} is not a setting of --scheme {args.scheme}")
+    if args.xi_ratio is not None and "xi_ratio" not in accepted:
+        raise CLIError("--xi-ratio", f"only for --scheme etc and stc (Theorems 1, 2), got "
+                                     f"--scheme {args.scheme}")
+    eps1 = args.eps1 if args.eps1 is not None else DEFAULT_EPS[args.scheme][0]
+    eps2 = args.eps2 if args.eps2 is not None else DEFAULT_EPS[args.scheme][1]
+    fallback = None if args.fallback.lower() == "none" else args.fallback
+    margins = {k: v for k, v in (("eps", args.eps_margin), ("nonstrict_eps", args.nonstrict_margin))
+               if v is not None}
+    clarabel = dict(CLARABEL_TOLERANCES)
+    solver_kwargs = clarabel if args.solver.upper() == "CLARABEL" else {}
+    solver_kwargs.update(_parse_solver_opts(args.solver_opt))
+    fallback_kwargs = clarabel if fallback is not None and fallback.upper() == "CLARABEL" else {}
+    try:
+        options = SolverOptions(solver=args.solver, fallback=fallback, solver_kwargs=solver_kwargs,
+                                fallback_kwargs=fallback_kwargs, **margins)
+    except JaxVerifyError as exc:
+        raise CLIError("--solver", str(exc)) from None
+    u_max = args.umax if args.umax > 0 else None
+    base = {"delta_rho": args.delta_rho, "delta_sigma": args.delta_sigma,
+            "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
+            "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
+            "profile": args.profile, "objective": args.objective, "options": options,
+            "saturation": args.saturation, "xi_ratio": args.xi_ratio}
+    with jax.enable_x64(True):
+        net, weights_path = load_network(args.weights, u_max)
+        loop = pendulum(profile=args.profile, with_sector=args.with_sector)
+        base["weights_path"] = weights_path
+
+        def certify(overrides):
+            kwargs = {k: v for k, v in {**base, **overrides}.items() if k in accepted}
+            for name in ("vartheta_min", "vartheta_max", "s_max"):
+                if name in kwargs and float(kwargs[name]).is_integer():
+                    kwargs[name] = int(kwargs[name])
+            return fn(loop, net, **kwargs)
+
+        if grid or search is not None:
+            return _run_many(args, certify, grid, search, net, loop)
+        cert = certify({})
+    rows = [("", certificate_summary(cert))]
+    _print_table(rows)
+    if cert.message:
+        print(f"message: {cert.message}")
+    for reason in cert.unsound_reasons:
+        print(f"unsound: {reason}")
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(cert.to_json_dict(), indent=1))
+        print(f"wrote {out}")
+    _maybe_plot(args, [cert], net, loop)
+    return 0
+
+
+def _run_many(args, certify, grid, search, net, loop) -> int:
+    import itertools
+
+    from jaxverify.certificates import certificate_summary, largest_certified_roa
+
+    sink = None
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sink = path.open("w")
+    rows, certs, errors = [], [], 0
+
+    def run_point(overrides, index, total):
+        nonlocal errors
+        label = ", ".join(f"{k}={v:g}" for k, v in overrides.items())
+        print(f"[{index}/{total}] {label} ...", flush=True)
+        record = {"kind": "point", "point": overrides}
+        try:
+            cert = certify(overrides)
+        except JaxVerifyError as exc:
+            errors += 1
+            rows.append((label, {"status": f"error: {exc}"}))
+            record["error"] = str(exc)
+            cert = None
+        else:
+            summary = certificate_summary(cert)
+            rows.append((label, summary))
+            certs.append(cert)
+            record["certificate"] = cert.to_json_dict()
+            print(f"[{index}/{total}] {label}: {summary['status']}", flush=True)
+        if sink is not None:
+            sink.write(json.dumps(record) + "\n")
+            sink.flush()
+        return cert
+
+    try:
+        if grid:
+            names = [n for n, _ in grid]
+            points = list(itertools.product(*[v for _, v in grid]))
+            for i, values in enumerate(points, start=1):
+                run_point(dict(zip(names, values)), i, len(points))
+        else:
+            counter = itertools.count(1)
+            result = largest_certified_roa(
+                lambda r: run_point({"delta_rho": r}, next(counter), "?"), search[0], search[1],
+                tol=args.search_tol)
+            best = result.best
+            summary = {"kind": "search", "lo": search[0], "hi": search[1],
+                       "tol_achieved": result.tol_achieved, "feasible_max": result.feasible_max,
+                       "best_delta_rho": None if best is None else best.settings["delta_rho"],
+                       "best_area": None if best is None else best.ellipsoid.volume,
+                       "evaluations": len(result.trace)}
+            if sink is not None:
+                sink.write(json.dumps(summary) + "\n")
+            print(f"search: best delta_rho = {summary['best_delta_rho']}, area = "
+                  f"{summary['best_area']}, tolerance achieved {result.tol_achieved:.3g}")
+            certs = [best] if best is not None else []
+    finally:
+        if sink is not None:
+            sink.close()
+    _print_table(rows)
+    if sink is not None:
+        print(f"wrote {args.json}")
+    _maybe_plot(args, certs, net, loop)
+    return EXIT_USAGE if errors else 0
+
+
+def _fmt(value, spec):
+    width = spec.split(".")[0]
+    return format("-", f">{width}") if value is None else format(value, spec)
+
+
+def _print_table(rows) -> None:
+    print(f"{'point':<34} {'status':<18} {'verified':>8} {'sound':>6} {'trace P1':>10} {'area':>9} "
+          f"{'build s':>8} {'solve s':>8} {'check s':>8}")
+    for label, s in rows:
+        if "verified" not in s:
+            print(f"{label or '-':<34} {s['status']}")
+            continue
+        print(f"{label or '-':<34} {s['status']:<18} {s['verified']!s:>8} {s['sound']!s:>6} "
+              f"{_fmt(s['trace_P1'], '10.4g')} {_fmt(s['area'], '9.4g')} "
+              f"{_fmt(s['build_s'], '8.2f')} {_fmt(s['solve_s'], '8.2f')} {_fmt(s['check_s'], '8.2f')}")
+
+
+def _maybe_plot(args, certs, net, loop) -> None:
+    if not args.plot:
+        return
+    from jaxverify.plots import plot_roa, save_figure
+
+    fig = plot_roa([c for c in certs if c is not None], None, np.asarray(net.weights[0]),
+                   phi=loop.plant.nu_bound)
+    print(f"wrote {save_figure(fig, args.plot)}")
+

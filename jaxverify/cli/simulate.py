@@ -1,0 +1,200 @@
+"""``jaxverify simulate``: the pendulum loop under periodic, event-triggered or self-triggered
+sampling; prints the transmission counts, writes JSON and a figure."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from jaxverify.cli._common import (
+    WEIGHTS_HELP,
+    CLIError,
+    load_network,
+    parse_spd,
+    parse_states,
+    parse_varthetas,
+    read_certificate,
+)
+from jaxverify.errors import JaxVerifyError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="simulate the pendulum loop under periodic / event- / self-triggered sampling",
+        description="Simulate the paper's pendulum loop (Section 5) and count transmissions.",
+    )
+    p.add_argument("--scheme", choices=("periodic", "etc", "stc"), default="etc",
+                   help="periodic sampling, dynamic event trigger (ets1), or self trigger (sts1)")
+    p.add_argument("--x0", default="0.19,3.5", help="initial state(s): 'x1,x2' or 'a,b;c,d'")
+    p.add_argument("--steps", type=int, default=800, help="number of time steps")
+    p.add_argument("--vartheta", default="4",
+                   help="sampling interval(s) for periodic/etc; a list runs them batched")
+    p.add_argument("--eps1", type=float, default=0.003, help="epsilon_1 of (as2) or (st2)")
+    p.add_argument("--eps2", type=float, default=0.002, help="epsilon_2 of (as2) or (st2)")
+    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3)")
+    p.add_argument("--g", type=float, default=500.0, help="g of (asl)")
+    p.add_argument("--alpha0", type=float, default=0.0, help="alpha(0) >= 0 of (as3)")
+    p.add_argument("--xi1", default="1,0;0,1", help="Xi_1 as 'a,b;c,d' (symmetric, positive definite)")
+    p.add_argument("--xi2", default="1,0;0,1", help="Xi_2 as 'a,b;c,d' (symmetric, positive definite)")
+    p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (s1)")
+    p.add_argument("--umax", type=float, default=0.7,
+                   help="input saturation |u| <= umax (0 or negative: none)")
+    p.add_argument("--alpha-update", choices=("reset", "paper"), default="reset",
+                   help="beta used in (as3) at a transmission: after the error reset (sound) or "
+                        "before it (the paper's code)")
+    p.add_argument("--profile", choices=("sound", "paper"), default="sound",
+                   help="IQC filter of the plotted filter state xi (DESIGN.md item 2)")
+    p.add_argument("--weights", default=None,
+                   help=WEIGHTS_HELP)
+    p.add_argument("--converge-tol", type=float, default=1e-3,
+                   help="a run has converged if ||x(steps)|| <= this")
+    p.add_argument("--certificate", default=None, metavar="CERT.json",
+                   help="take the scheme, Xi1, Xi2, eps1, eps2, mu, g, s_max, umax and the IQC "
+                        "filter from a `jaxverify certify` certificate (overrides those flags)")
+    p.add_argument("--json", default=None, help="write the runs as JSON here")
+    p.add_argument("--plot", default=None, help="write a figure of the runs here (.png)")
+    p.set_defaults(handler=run)
+
+
+def _matrix_arg(value) -> str:
+    return ";".join(",".join(repr(float(v)) for v in row) for row in np.asarray(value, float))
+
+
+def apply_certificate(args) -> None:
+    """Overrides ``args`` of ``simulate`` with the trigger, the IQC filter, ``u_max`` and the
+    weights of ``args.certificate`` (:func:`~jaxverify.certificates.trigger_from_certificate`)."""
+    import jax
+
+    from jaxverify.certificates import filter_profile, loop_from_settings, trigger_from_certificate
+
+    cert = read_certificate(args.certificate)
+    st = cert.settings
+    with jax.enable_x64(True):
+        try:
+            scheme, trigger, _ = trigger_from_certificate(cert, loop_from_settings(st))
+        except JaxVerifyError as exc:
+            raise CLIError("--certificate", str(exc)) from None
+    args.scheme = scheme
+    if scheme != "periodic":
+        args.xi1, args.xi2 = _matrix_arg(trigger.Xi1), _matrix_arg(trigger.Xi2)
+        args.eps1, args.eps2 = float(trigger.eps1), float(trigger.eps2)
+    if scheme == "etc":
+        args.mu, args.g = float(trigger.mu), float(trigger.g)
+    if scheme == "stc":
+        args.s_max = trigger.s_max
+    args.umax = float(st["u_max"]) if st.get("u_max") else 0.0
+    args.profile = filter_profile(st)
+    if args.weights is None and st.get("weights"):
+        args.weights = st["weights"]
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxverify import simulate, systems, triggers
+
+    if args.certificate:
+        apply_certificate(args)
+    if args.steps < 1:
+        raise CLIError("--steps", f"expected an integer >= 1, got {args.steps}")
+    if args.s_max < 1:
+        raise CLIError("--s-max", f"expected an integer >= 1, got {args.s_max}")
+    varthetas = parse_varthetas(args.vartheta) if args.scheme != "stc" else []
+    u_max = args.umax if args.umax > 0 else None
+    with jax.enable_x64(True):
+        net, weights_path = load_network(args.weights, u_max)
+        n = net.n
+        x0s = parse_states(args.x0, n, "--x0")
+        xi1 = parse_spd(args.xi1, n, "--xi1")
+        xi2 = parse_spd(args.xi2, n, "--xi2")
+        loop = systems.pendulum(profile=args.profile)
+        try:
+            if args.scheme == "periodic":
+                trigger = triggers.Periodic(vartheta=jnp.asarray(varthetas[0]))
+            elif args.scheme == "etc":
+                trigger = triggers.DynamicEventTrigger(
+                    vartheta=jnp.asarray(varthetas[0]), eps1=jnp.asarray(args.eps1),
+                    eps2=jnp.asarray(args.eps2), mu=jnp.asarray(args.mu), g=jnp.asarray(args.g),
+                    Xi1=jnp.asarray(xi1), Xi2=jnp.asarray(xi2), alpha0=jnp.asarray(args.alpha0),
+                    alpha_update=args.alpha_update,
+                )
+            else:
+                trigger = triggers.SelfTrigger(
+                    eps1=jnp.asarray(args.eps1), eps2=jnp.asarray(args.eps2), s_max=args.s_max,
+                    Xi1=jnp.asarray(xi1), Xi2=jnp.asarray(xi2),
+                )
+        except JaxVerifyError as exc:
+            raise CLIError(f"--{args.scheme} settings", str(exc)) from None
+        batch_varthetas = jnp.asarray(varthetas) if varthetas else None
+        traj = simulate.rollout_batch(
+            loop, net, trigger, jnp.asarray(x0s), args.steps, varthetas=batch_varthetas,
+            summary=False,
+        )
+        runs = _runs_from_trajectory(traj, args, varthetas, x0s, weights_path)
+    _print_runs(runs)
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps([r["record"] for r in runs], indent=2))
+        print(f"wrote {out}")
+    if args.plot:
+        from jaxverify.plots import plot_simulation, save_figure
+
+        fig = plot_simulation(
+            [{"label": r["label"], "eta": r["eta"], "transmission_steps": r["record"]["transmission_steps"]}
+             for r in runs],
+            Ts=0.01,
+        )
+        path = save_figure(fig, args.plot)
+        print(f"wrote {path}")
+    return 0
+
+
+def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict]:
+    eta = np.asarray(traj.eta)
+    sent = np.asarray(traj.transmitted)
+    if not varthetas:  # (N, ...) -> (1, N, ...)
+        eta, sent = eta[None], sent[None]
+    settings = {
+        "eps1": args.eps1, "eps2": args.eps2, "mu": args.mu, "g": args.g, "alpha0": args.alpha0,
+        "Xi1": parse_spd(args.xi1, x0s.shape[1], "--xi1").tolist(),
+        "Xi2": parse_spd(args.xi2, x0s.shape[1], "--xi2").tolist(),
+        "s_max": args.s_max, "umax": args.umax if args.umax > 0 else None,
+        "alpha_update": args.alpha_update, "profile": args.profile, "weights": str(weights_path),
+        "converge_tol": args.converge_tol,
+    }
+    runs = []
+    for iv in range(eta.shape[0]):
+        for ix in range(eta.shape[1]):
+            steps_sent = np.flatnonzero(sent[iv, ix]).tolist()
+            x_final = eta[iv, ix, -1, : x0s.shape[1]]
+            vartheta = varthetas[iv] if varthetas else None
+            record = {
+                "scheme": args.scheme, "vartheta": vartheta, "steps": args.steps,
+                "x0": x0s[ix].tolist(), "transmissions": len(steps_sent),
+                "transmission_steps": steps_sent,
+                "savings": 1.0 - len(steps_sent) / args.steps,
+                "x_final": x_final.tolist(),
+                "converged": bool(np.all(np.isfinite(x_final))
+                                  and np.linalg.norm(x_final) <= args.converge_tol),
+                "settings": settings,
+            }
+            x0_text = "(" + ", ".join(f"{float(v):g}" for v in x0s[ix]) + ")"
+            label = f"vartheta={vartheta}" if vartheta else f"x0={x0_text}"
+            if varthetas and len(x0s) > 1:
+                label += f", x0={x0_text}"
+            runs.append({"record": record, "label": label, "eta": eta[iv, ix]})
+    return runs
+
+
+def _print_runs(runs) -> None:
+    print(f"{'run':<28} {'transmissions':>13} {'savings':>8}  {'x_final':<26} converged")
+    for r in runs:
+        rec = r["record"]
+        xf = ", ".join(f"{v:+.2e}" for v in rec["x_final"])
+        print(f"{r['label']:<28} {rec['transmissions']:>6} / {rec['steps']:<5} {rec['savings']:>7.2%}  "
+              f"({xf})  {rec['converged']}")

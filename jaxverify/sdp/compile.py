@@ -1,0 +1,215 @@
+"""Affine-LMI compiler: each LMI, a JAX function of the decision variables, as ``F0 + J d``.
+
+Each certificate writes its LMIs once, as JAX functions of the unpacked decision variables,
+affine in them (DESIGN.md, "one JAX definition of each LMI"). :func:`compile_problem` turns
+each into ``F(d) = F0 + J d`` (``F0 = fn(0)``, ``J = jacfwd(fn)(0)``, float64, symmetrised,
+sparse), after checking that ``fn`` is affine at a random probe point. The solvers
+(:mod:`jaxverify.sdp.solve`) work on this compiled form; the float64 check calls the
+original functions again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+
+from jaxverify.sdp.variables import Vars, VariableSpec
+from jaxverify.errors import SettingError, ShapeError
+
+AFFINE_RTOL = 1e-8
+"""Relative tolerance of the affinity test of a compiled function at random probe points."""
+AFFINE_PROBE_SEED = 0
+"""Seed of the (local, deterministic) probe point of the affinity test."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LMI:
+    """The inequality ``sym F(vars) <= 0`` (or ``>= 0``), ``F`` affine in the variables.
+
+    ``F(vars) = fn(vars)``, or ``fn(vars, args)`` when ``args`` is given. The second form is the
+    fast one: ``fn`` must then be hashable (a module-level function or a frozen dataclass with
+    ``__call__``) and ``args`` a pytree of arrays and numbers; :func:`compile_problem` compiles
+    its linearisation once per ``(fn, variables)`` and reuses it for every ``args`` of the same
+    shapes (the LMIs of a grid of certificates).
+
+    Attributes:
+        name: Constraint name, e.g. ``"ma1_vartheta_u"``.
+        fn: JAX function to a ``(k, k)`` matrix; its symmetric part counts.
+        strict: If True, ``<= -eps I`` (``>= eps I``) in the solve, with margin in the check.
+        sense: ``"<=0"`` (negative semidefinite) or ``">=0"`` (positive semidefinite).
+        args: None, or the second argument of ``fn``.
+    """
+
+    name: str
+    fn: Callable[..., jax.Array]
+    strict: bool
+    sense: str = "<=0"
+    args: Any = None
+
+    def __post_init__(self) -> None:
+        if self.sense not in ("<=0", ">=0"):
+            raise SettingError(f"expected sense '<=0' or '>=0' for {self.name!r}, "
+                               f"got {self.sense!r}")
+        if not callable(self.fn):
+            raise SettingError(f"expected a callable fn for LMI {self.name!r}")
+
+    def value(self, variables: Vars) -> jax.Array:
+        """``F(variables)``."""
+        return self.fn(variables) if self.args is None else self.fn(variables, self.args)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CompiledLMI:
+    """``sym fn(unpack(d)) = f0 + reshape(A @ d, (k, k), order="F")``, A sparse ``(k*k, size)``."""
+
+    lmi: LMI
+    f0: np.ndarray
+    A: sp.csc_matrix
+
+    def evaluate(self, d: Any) -> np.ndarray:
+        """The compiled affine map at ``d`` (NumPy float64)."""
+        k = self.f0.shape[0]
+        return self.f0 + (self.A @ np.asarray(d, dtype=np.float64)).reshape((k, k), order="F")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CompiledProblem:
+    """Output of :func:`compile_problem`: LMIs, objective ``c @ d + c0`` (``c`` None: none)."""
+
+    spec: VariableSpec
+    lmis: tuple[CompiledLMI, ...]
+    c: np.ndarray | None
+    c0: float
+
+
+def _linearise(f: Callable[[jax.Array], jax.Array], m: int,
+               what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Value at 0 and Jacobian ``(*out, m)`` of ``f`` (one jacfwd); raises if not affine."""
+    zero = jnp.zeros(m, dtype=jnp.float64)
+    jac, val = jax.jacfwd(lambda d: (f(d),) * 2, has_aux=True)(zero)
+    f0, jac = np.asarray(val, dtype=np.float64), np.asarray(jac, dtype=np.float64)
+    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
+        raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
+    jac2 = jac.reshape(-1, m)
+    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
+    for p in (probe, -probe):
+        got = np.asarray(f(jnp.asarray(p)), dtype=np.float64).reshape(-1)
+        _check_affine(what, got, f0.reshape(-1), jac2, p)
+    return f0, jac
+
+
+@functools.lru_cache(maxsize=256)
+def _jitted_linearisation(fn: Callable[..., jax.Array], spec: VariableSpec):
+    """``args -> (F(0), dF/dd, F(probe), F(-probe))`` for ``F = fn(unpack(d), args)``, jitted.
+
+    One ``jacfwd`` per variable: a variable's tangent then flows only through the terms it
+    enters (jacfwd in the flat ``d`` would push all ``m`` tangents through every term).
+    """
+    def linearisation(args, probe):
+        zero = spec.unpack(jnp.zeros(spec.size))
+        f0 = jnp.asarray(fn(zero, args))
+        jacs = []
+        for var in spec.variables:
+            def of_var(seg, var=var):
+                return jnp.asarray(fn({**zero, var.name: var.unpack(seg)}, args))
+            jacs.append(jax.jacfwd(of_var)(jnp.zeros(var.size)).reshape(*f0.shape, var.size))
+        return (f0, jnp.concatenate(jacs, axis=-1), jnp.asarray(fn(spec.unpack(probe), args)),
+                jnp.asarray(fn(spec.unpack(-probe), args)))
+    return jax.jit(linearisation)
+
+
+@functools.lru_cache(maxsize=256)
+def jitted(fn: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
+    """``jax.jit(fn)``, one per hashable LMI function (the float64 check,
+    :func:`~jaxverify.sdp.solve.check_point`)."""
+    return jax.jit(fn)
+
+
+def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_linearise` for an LMI with ``args``, through :func:`_jitted_linearisation`."""
+    m = spec.size
+    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
+    try:
+        lin = _jitted_linearisation(lmi.fn, spec)
+    except TypeError as exc:  # fn not hashable
+        raise SettingError(f"expected a hashable fn for LMI {lmi.name!r} with args: {exc}") \
+            from None
+    f0, jac, f_pos, f_neg = (np.asarray(a, dtype=np.float64) for a in lin(lmi.args, probe))
+    what = f"LMI {lmi.name!r}"
+    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
+        raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
+    jac2 = jac.reshape(-1, m)
+    for p, got in ((probe, f_pos), (-probe, f_neg)):
+        _check_affine(what, got.reshape(-1), f0.reshape(-1), jac2, p)
+    return f0, jac
+
+
+def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2: np.ndarray,
+                  p: np.ndarray) -> None:
+    scale = 1.0 + np.max(np.abs(f0)) + np.max(np.abs(jac2) @ np.abs(p))
+    err = float(np.max(np.abs(got - f0 - jac2 @ p)))
+    if not err <= AFFINE_RTOL * scale:
+        raise SettingError(
+            f"{what} is not affine in the decision variables: at a random point it differs "
+            f"from its linearisation at 0 by {err:.3g} (relative {err / scale:.3g}, "
+            f"expected <= {AFFINE_RTOL:g})")
+
+
+def _out_shape(f: Callable[[jax.Array], jax.Array], m: int) -> tuple[int, ...]:
+    return jax.eval_shape(f, jax.ShapeDtypeStruct((m,), jnp.float64)).shape
+
+
+def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
+                    objective: Callable[[Vars], jax.Array] | None = None) -> CompiledProblem:
+    """Compiles LMIs and an affine objective (minimised) to sparse affine maps of ``d``.
+
+    Raises:
+        SettingError: Duplicate LMI names, no variables, a function not affine or not finite.
+        ShapeError: An LMI not returning a square matrix, or the objective not a scalar.
+    """
+    names = [lmi.name for lmi in lmis]
+    if len(set(names)) != len(names):
+        raise SettingError(f"expected unique LMI names, got {names}")
+    m = spec.size
+    if m == 0:
+        raise SettingError("expected at least one decision variable")
+    compiled = []
+    with jax.enable_x64(True):
+        for lmi in lmis:
+            fn = lambda d, lmi=lmi: jnp.asarray(lmi.value(spec.unpack(d)))  # noqa: E731
+            shape = _out_shape(fn, m) if lmi.args is None else None
+            if shape is None:
+                f0, jac = _linearise_cached(lmi, spec)
+                shape = f0.shape
+            if len(shape) != 2 or shape[0] != shape[1]:
+                raise ShapeError(f"expected LMI {lmi.name!r} to return a square matrix, "
+                                 f"got shape {shape}")
+            if lmi.args is None:
+                f0, jac = _linearise(fn, m, f"LMI {lmi.name!r}")
+            k = shape[0]
+            jac = 0.5 * (jac + jac.transpose(1, 0, 2))
+            a = sp.csc_matrix(jac.transpose(1, 0, 2).reshape(k * k, m))  # row i + k j: order F
+            compiled.append(CompiledLMI(lmi, 0.5 * (f0 + f0.T), a))
+        c, c0 = None, 0.0
+        if objective is not None:
+            obj = lambda d: jnp.asarray(objective(spec.unpack(d)))  # noqa: E731
+            if _out_shape(obj, m) != ():
+                raise ShapeError(f"expected the objective to return a scalar, "
+                                 f"got shape {_out_shape(obj, m)}")
+            v0, c = _linearise(obj, m, "the objective")
+            c0 = float(v0)
+    return CompiledProblem(spec, tuple(compiled), c, c0)
+
+
+def trace_objective(name: str, weight: Any | None = None) -> Callable[[Vars], jax.Array]:
+    """Objective ``trace(weight @ vars[name])``, or ``trace(vars[name])`` if weight is None."""
+    def objective(v: Vars) -> jax.Array:
+        return jnp.trace(v[name] if weight is None else jnp.asarray(weight) @ v[name])
+    return objective

@@ -1,0 +1,130 @@
+import json
+
+import numpy as np
+import pytest
+
+from jaxverify.cli import EXIT_USAGE, main
+from tests.helpers import run_cli
+
+
+def run(capsys, *argv):
+    return run_cli(capsys, "simulate", *argv)
+
+
+def test_simulate_batched_varthetas_json_and_plot(tmp_path, capsys, paper_weights_dir):
+    js, png = tmp_path / "runs.json", tmp_path / "runs.png"
+    code, out, _ = run(capsys, "--vartheta", "4,2", "--steps", "200", "--weights", str(paper_weights_dir),
+                       "--json", str(js), "--plot", str(png))
+    assert code == 0
+    records = json.loads(js.read_text())
+    assert [r["vartheta"] for r in records] == [4, 2]
+    for r in records:
+        assert set(r) >= {"scheme", "vartheta", "steps", "transmissions", "transmission_steps",
+                          "savings", "x_final", "converged", "settings"}
+        assert r["transmissions"] == len(r["transmission_steps"])
+        assert r["transmission_steps"][0] == 0
+        assert all(s % r["vartheta"] == 0 for s in r["transmission_steps"])
+        assert r["savings"] == pytest.approx(1 - r["transmissions"] / 200)
+        assert f"{r['transmissions']:>6} / 200" in out
+    assert png.stat().st_size > 10_000
+
+
+def test_simulate_stc_and_periodic(tmp_path, capsys, paper_weights_dir):
+    js = tmp_path / "stc.json"
+    code, _, _ = run(capsys, "--scheme", "stc", "--x0", "0.19,3.5;-0.33,-3.3", "--eps1", "0.8",
+                     "--eps2", "0.6", "--steps", "100", "--weights", str(paper_weights_dir), "--json", str(js))
+    assert code == 0
+    records = json.loads(js.read_text())
+    assert len(records) == 2 and all(r["vartheta"] is None for r in records)
+    code, _, _ = run(capsys, "--scheme", "periodic", "--vartheta", "5", "--steps", "100",
+                     "--weights", str(paper_weights_dir), "--json", str(js))
+    assert code == 0
+    assert json.loads(js.read_text())[0]["transmissions"] == 20
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--xi1", "1,0,0;0,1,0"], "--xi1"),
+    (["--xi2", "1,2;2,1"], "--xi2"),  # not positive definite
+    (["--xi1", "1,0.5;0,1"], "--xi1"),  # not symmetric
+    (["--vartheta", "0"], "--vartheta"),
+    (["--vartheta", "1.5"], "--vartheta"),
+    (["--x0", "0.1"], "--x0"),
+    (["--x0", "a,b"], "--x0"),
+    (["--steps", "0"], "--steps"),
+    (["--eps1", "1.5"], "--etc settings"),
+    (["--mu", "0.9", "--g", "2"], "--etc settings"),
+])
+def test_bad_input_is_one_line_naming_the_flag(argv, flag, capsys, paper_weights_dir):
+    code, _, err = run(capsys, "--weights", str(paper_weights_dir), "--steps", "10", *argv)
+    assert code == EXIT_USAGE
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], err
+
+
+def test_missing_and_nan_weights(tmp_path, capsys):
+    code, _, err = run(capsys, "--weights", str(tmp_path / "absent"))
+    assert code == EXIT_USAGE and "--weights" in err and len(err.strip().splitlines()) == 1
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    w = np.ones((4, 2))
+    w[1, 1] = np.nan
+    np.savetxt(bad / "W1.csv", w, delimiter=",")
+    np.savetxt(bad / "W2.csv", np.ones((1, 4)), delimiter=",")
+    code, _, err = run(capsys, "--weights", str(bad))
+    assert code == EXIT_USAGE and "NaN" in err and "--weights" in err
+
+
+def test_compilation_cache_can_be_turned_off(monkeypatch):
+    import jax
+
+    from jaxverify import cli
+
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv(cli.CACHE_ENV, "off")
+    cli._enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == before
+
+
+def test_compilation_cache_goes_where_the_environment_says(monkeypatch, tmp_path):
+    import jax
+
+    from jaxverify import cli
+
+    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path))
+    cli._enable_compilation_cache()
+    assert jax.config.jax_compilation_cache_dir == str(tmp_path)
+
+
+def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_dir, capsys):
+    import numpy as np
+
+    from jaxverify.certificates import Certificate
+
+    xi1, xi2 = np.array([[2.0, 0.1], [0.1, 1.0]]), np.array([[3.0, 0.0], [0.0, 0.5]])
+    settings = {"eps1": 0.01, "eps2": 0.02, "mu": 0.1, "g": 100.0, "u_max": 0.7, "vartheta_min": 1,
+                "vartheta_max": 5,
+                "weights": str(paper_weights_dir), "iqc": [{"name": "off_by_one", "filter": "sector"}]}
+    cert = Certificate(scheme="event_triggered", profile="paper", status="verified",
+                       variables={"P": np.eye(3), "Xi1": xi1, "Xi2": xi2}, settings=settings)
+    path = tmp_path / "cert.json"
+    path.write_text(json.dumps(cert.to_json_dict()))
+    from_cert, by_hand = tmp_path / "a.json", tmp_path / "b.json"
+    assert main(["simulate", "--certificate", str(path), "--vartheta", "3", "--steps", "200",
+                 "--json", str(from_cert)]) == 0
+    assert main(["simulate", "--scheme", "etc", "--vartheta", "3", "--steps", "200", "--eps1", "0.01",
+                 "--eps2", "0.02", "--mu", "0.1", "--g", "100", "--xi1", "2,0.1;0.1,1",
+                 "--xi2", "3,0;0,0.5", "--umax", "0.7", "--profile", "paper",
+                 "--json", str(by_hand)]) == 0
+    a, b = json.loads(from_cert.read_text())[0], json.loads(by_hand.read_text())[0]
+    assert a["settings"]["Xi1"] == xi1.tolist() and a["settings"]["eps2"] == 0.02
+    assert a["settings"]["profile"] == "paper" and a["settings"]["umax"] == 0.7
+    assert a["transmission_steps"] == b["transmission_steps"] and a["x_final"] == b["x_final"]
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    assert main(["simulate", "--certificate", str(bad)]) == 2
+    assert "--certificate" in capsys.readouterr().err
+
+
+def test_certify_xi_ratio_is_for_the_triggered_schemes_only(capsys):
+    assert main(["certify", "--scheme", "periodic", "--xi-ratio", "1"]) == EXIT_USAGE
+    assert "--xi-ratio" in capsys.readouterr().err

@@ -1,0 +1,115 @@
+"""`jaxverify validate` end to end on a hand-built certificate of a small stable loop."""
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from jaxverify.certificates import Certificate
+from jaxverify.cli import EXIT_USAGE, main
+from jaxverify.network import network_from_weights, save_weights
+from jaxverify.systems import pendulum
+
+
+def _lqr(A, B, iters=20000):
+    P, Q, R = np.eye(2), np.diag([100.0, 10.0]), np.eye(1)
+    for _ in range(iters):
+        K = np.linalg.solve(B.T @ P @ B + R, B.T @ P @ A)
+        P = Q + A.T @ P @ (A - B @ K)
+    return K
+
+
+def _stable_certificate(tmp_path, flipped=False):
+    """A certificate file for the LQR-controlled pendulum: its Lyapunov ellipse, |x1| <= 0.1
+    (``flipped``: the same file for the destabilising network u = +K x)."""
+    loop = pendulum()
+    A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
+    K = _lqr(A, B)
+    P_lyap = sla.solve_discrete_lyapunov((A - B @ K).T, np.eye(2))
+    P1 = P_lyap * np.linalg.inv(P_lyap)[0, 0] / 0.1**2  # ellipse with |x1| <= 0.1
+    P = np.zeros((3, 3))
+    P[:2, :2], P[2, 2] = P1, 1e-6
+    weights = tmp_path / "net"
+    save_weights(network_from_weights([K if flipped else -K]), weights)
+    settings = {"n": 2, "eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "vartheta_min": 1,
+                "vartheta_max": 2, "delta_rho": 50.0, "saturation": "none", "phi": 0.73,
+                "weights": str(weights), "u_max": None,
+                "iqc": [{"name": "off_by_one", "filter": "slope"}]}
+    cert = Certificate(scheme="etc", profile="sound", status="verified",
+                       variables={"P": P, "Xi1": np.eye(2), "Xi2": np.eye(2)}, settings=settings)
+    cert_path = tmp_path / "cert.json"
+    cert_path.write_text(json.dumps(cert.to_json_dict()))
+    return cert_path
+
+
+def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
+    cert_path, out_path = _stable_certificate(tmp_path), tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
+                 "--grid", "9", "--chunk-size", "100", "--json", str(out_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    report = json.loads(out_path.read_text())
+    assert report["samples"] == 200 and report["diverged"] == 0
+    assert report["premise_violations"]["x1_range"]["count"] == 0
+    assert out.splitlines()[-2] == "survived", out  # the verdict, then "wrote ..."
+    assert "FAILED" not in out
+    assert report["diagnosis"] is None and report["diagnosis_summary"] is None  # no --diagnose
+    assert "proof diagnosis" not in out
+
+
+@pytest.mark.parametrize("flipped", [False, True])
+def test_validate_cli_diagnose(tmp_path, capsys, x64, flipped):
+    """--diagnose adds the proof diagnosis: the stable loop has no counterexample to trace; the
+    flipped one has, each skipped (this hand-built certificate lacks Theorem 1's T_i, N_i, ..)."""
+    cert_path, out_path = _stable_certificate(tmp_path, flipped), tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
+                 "--grid", "0", "--chunk-size", "100", "--diagnose", "--json", str(out_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    report = json.loads(out_path.read_text())
+    assert report["diagnosis_note"] == "" and report["empirical_roa"] is None
+    verdicts = [line for line in out.splitlines() if line == "survived" or line.startswith("FAILED: ")]
+    assert verdicts == (["FAILED: 400 of 400 runs: diverged; 400 of 400 runs: x1_range"] if flipped
+                        else ["survived"])
+    diagnosis, summary = report["diagnosis"], report["diagnosis_summary"]
+    if not flipped:
+        assert diagnosis == [] and summary == {}
+        assert "proof diagnosis of 0 examples: no examples" in out.splitlines()
+        return
+    assert 0 < len(diagnosis) <= 8 and summary == {"skipped": len(diagnosis)}
+    assert diagnosis[0]["source"] == "diverged" and "missing" in diagnosis[0]["reason"]
+    assert f"proof diagnosis of {len(diagnosis)} examples: skipped {len(diagnosis)}" \
+        in out.splitlines()
+
+
+def test_validate_cli_plot(tmp_path, capsys, x64):
+    png = tmp_path / "figs" / "validation.png"
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)), "--samples",
+                 "200", "--steps", "300", "--grid", "21", "--chunk-size", "100", "--plot",
+                 str(png)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f"wrote {png}" in out.splitlines()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_validate_cli_plot_without_matplotlib(tmp_path, capsys, monkeypatch):
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "matplotlib" else find_spec(name, *a))
+    png = tmp_path / "validation.png"
+    code = main(["validate", "--certificate", str(tmp_path / "absent.json"), "--plot", str(png)])
+    err = capsys.readouterr().err
+    assert code == EXIT_USAGE and "error: --plot:" in err and "matplotlib" in err
+    assert not png.exists()
+
+
+def test_validate_cli_bad_certificate(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"scheme": "etc"}))
+    assert main(["validate", "--certificate", str(bad)]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "--certificate" in err and len(err.strip().splitlines()) == 1
+    assert main(["validate", "--certificate", str(tmp_path / "absent.json")]) == EXIT_USAGE
