@@ -7,7 +7,8 @@ The public API is re-exported here and in the public subpackages (:mod:`jaxverif
 from jaxverify.activations import ACTIVATIONS, Activation, get_activation, saturation
 from jaxverify.bounds import Interval, NetworkSectors, ibp, local_sector, network_sectors
 from jaxverify.certificates import (
-    Certificate, Ellipsoid, Problem, RoASearch, certify_event_triggered, certify_self_triggered,
+    Certificate, CheckReport, Ellipsoid, Problem, RoASearch, certify_event_triggered,
+    certify_self_triggered, check_certificate,
     certify_time_triggered, largest_certified_roa, solve_problem, trigger_from_certificate,
 )
 from jaxverify.errors import (
@@ -16,7 +17,7 @@ from jaxverify.errors import (
 )
 from jaxverify.network import (
     MLP, Network, find_pendulum_weights, forward, load_weights, network_from_flax,
-    network_from_weights, network_to_flax, preactivations, save_weights,
+    network_from_weights, network_sha256, network_to_flax, preactivations, save_weights,
 )
 from jaxverify.plots import plot_roa, plot_simulation, plot_validation
 from jaxverify.sdp import SolverOptions, Status
@@ -34,13 +35,13 @@ from jaxverify.validation import (
 __all__ = [
     "ACTIVATIONS", "Activation", "get_activation", "saturation",
     "Interval", "NetworkSectors", "ibp", "local_sector", "network_sectors",
-    "Certificate", "Ellipsoid", "Problem", "RoASearch", "certify_event_triggered",
+    "Certificate", "CheckReport", "Ellipsoid", "Problem", "check_certificate", "RoASearch", "certify_event_triggered",
     "certify_self_triggered", "certify_time_triggered", "largest_certified_roa",
     "solve_problem", "trigger_from_certificate",
     "CertificateFormatError", "JaxVerifyError", "SettingError", "ShapeError", "SolverError",
     "UnsoundSettingError", "WeightsError",
     "MLP", "Network", "find_pendulum_weights", "forward", "load_weights", "network_from_flax",
-    "network_from_weights", "network_to_flax", "preactivations", "save_weights",
+    "network_from_weights", "network_sha256", "network_to_flax", "preactivations", "save_weights",
     "plot_roa", "plot_simulation", "plot_validation", "SolverOptions", "Status",
     "Summary", "Trajectory", "rollout", "rollout_batch", "rollout_many",
     "NONLINEARITIES", "IQCFilter", "Loop", "Nonlinearity", "Plant", "augment", "combine_iqcs",

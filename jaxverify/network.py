@@ -8,6 +8,7 @@ Weight files are a directory of ``W1.csv .. Wk.csv`` (+ optional ``b1.csv ..``),
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from pathlib import Path
@@ -86,6 +87,21 @@ class Network:
     @property
     def has_bias(self) -> bool:
         return any(is_concrete(b) and np.any(np.asarray(b) != 0) for b in self.biases)
+
+
+def network_sha256(net: Network) -> str | None:
+    """SHA-256 of what the network computes: activation, ``u_max`` and every weight and bias
+    (shape and float64 bytes, in order); None while the weights are traced. A certificate
+    records it, and the checker compares it with the network it is given."""
+    arrays = (*net.weights, *net.biases)
+    if not all(is_concrete(a) for a in arrays):
+        return None
+    h = hashlib.sha256(f"{net.activation}|{net.u_max!r}".encode())
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a, np.float64))
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def network_from_weights(

@@ -5,6 +5,7 @@
 :class:`Problem` (variables and LMIs as JAX functions) for :func:`solve_problem`.
 """
 
+from jaxverify.certificates.check import CheckReport, check_certificate, rebuild_problem
 from jaxverify.certificates.event_triggered import build_event_triggered, certify_event_triggered
 from jaxverify.certificates.objectives import logdet_mm, minimise_weighted_trace, solve_problem
 from jaxverify.certificates.problem import Problem
@@ -18,6 +19,7 @@ from jaxverify.certificates.time_triggered import build_time_triggered, certify_
 from jaxverify.sdp import LMI, SolveResult, SolverOptions, Status, VariableSpec, solve
 
 __all__ = [
+    "CheckReport", "check_certificate", "rebuild_problem",
     "build_event_triggered", "certify_event_triggered", "logdet_mm", "minimise_weighted_trace",
     "solve_problem", "Problem", "Certificate", "Ellipsoid", "certificate_summary", "CERTIFY",
     "SCHEMES", "filter_profile", "loop_from_settings", "scheme_of", "trigger_from_certificate",

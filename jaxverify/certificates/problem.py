@@ -26,6 +26,7 @@ from jaxverify.bounds import Interval, network_sectors
 from jaxverify.certificates.structure import PROFILES, LoopStructure
 from jaxverify.certificates.validity import iqc_check
 from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
+from jaxverify.network import network_sha256
 from jaxverify.sdp.compile import LMI
 from jaxverify.sdp.solve import SolverOptions, require_solvers
 from jaxverify.sdp.variables import VariableSpec
@@ -294,6 +295,7 @@ def base_settings(loop: Any, net: Any, model: NetworkModel, *, scheme: str, prof
         "objective": objective,
         "u_max": net.u_max, "activation": net.activation, "widths": list(net.widths),
         "weights": None if weights_path is None else str(weights_path),
+        "network_sha256": network_sha256(net),
         "phi": loop.plant.nu_bound, "solver": options.solver, "fallback": options.fallback,
         "eps_margin": options.eps, **iqc_info, **model.info,
     }

@@ -11,10 +11,11 @@ from collections.abc import Callable
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify.certificates.event_triggered import certify_event_triggered
+from jaxverify.certificates.event_triggered import build_event_triggered, certify_event_triggered
 from jaxverify.certificates.result import Certificate
-from jaxverify.certificates.self_triggered import certify_self_triggered
-from jaxverify.certificates.time_triggered import certify_time_triggered
+from jaxverify.certificates.problem import Problem
+from jaxverify.certificates.self_triggered import build_self_triggered, certify_self_triggered
+from jaxverify.certificates.time_triggered import build_time_triggered, certify_time_triggered
 from jaxverify.errors import CertificateFormatError, SettingError, ShapeError
 from jaxverify.systems import Loop, pendulum
 from jaxverify.triggers import DynamicEventTrigger, Periodic, SelfTrigger
@@ -26,6 +27,9 @@ CERTIFY: dict[str, Callable[..., Certificate]] = {
     "periodic": certify_time_triggered, "etc": certify_event_triggered,
     "stc": certify_self_triggered}
 """Short scheme name -> its ``certify_*`` function."""
+BUILD: dict[str, Callable[..., Problem]] = {
+    "periodic": build_time_triggered, "etc": build_event_triggered, "stc": build_self_triggered}
+"""Short scheme name -> its ``build_*`` function (the problem without the solve)."""
 DEFAULT_EPS = {"etc": (0.003, 0.002), "stc": (0.8, 0.6), "periodic": (None, None)}
 """Short scheme name -> the paper's ``(eps1, eps2)`` (Section 5)."""
 
