@@ -30,6 +30,7 @@ demo: $(VENV)/.installed-demo
 	    --vartheta 4,3,2,1 --json $(OUT)/simulate_etc_paper_xi.json --plot $(OUT)/simulate_etc_paper_xi.png
 	$(BIN)/jaxverify certify --scheme etc --profile sound --with-sector --delta-rho 0.1 --xi-ratio 0.1 \
 	    --vartheta-min 1 --vartheta-max 5 --json $(OUT)/cert_etc_sound.json --plot $(OUT)/cert_etc_sound.png
+	$(BIN)/jaxverify check $(OUT)/cert_etc_sound.json
 	$(BIN)/jaxverify simulate --certificate $(OUT)/cert_etc_sound.json --x0 0.3,0.5 --steps 2000 \
 	    --vartheta 1,2,3,4,5 --json $(OUT)/simulate_etc_sound_xi.json --plot $(OUT)/simulate_etc_sound_xi.png
 	$(BIN)/jaxverify validate --certificate $(OUT)/cert_etc_sound.json --samples 20000 --steps 2000 \

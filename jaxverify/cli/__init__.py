@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from jaxverify.cli import certify, check, simulate, validate
-from jaxverify.cli._common import EXIT_USAGE, CLIError
+from jaxverify.cli._common import EXIT_REFUSED, EXIT_USAGE, CertificateRefused, CLIError
 from jaxverify.errors import JaxVerifyError
 
 __all__ = ["CACHE_ENV", "EXIT_USAGE", "CLIError", "build_parser", "main"]
@@ -64,6 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     except CLIError as exc:
         print(f"jaxverify {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except CertificateRefused as exc:
+        print(f"jaxverify {args.command}: refused: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     except JaxVerifyError as exc:
         print(f"jaxverify {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

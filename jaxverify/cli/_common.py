@@ -10,9 +10,23 @@ import numpy as np
 
 from jaxverify.errors import JaxVerifyError
 
+EXIT_NEGATIVE = 1
+"""A negative verdict: no verified certificate, validation FAILED."""
 EXIT_USAGE = 2
+"""Bad command-line input or settings."""
+EXIT_REFUSED = 3
+"""A certificate file failed :func:`~jaxverify.certificates.check_certificate`."""
+EXIT_INTERRUPTED = 130
+"""Ctrl-C: what was complete is kept."""
 WEIGHTS_HELP = ("directory of W1.csv.. or .npz (default: shared/data/pendulum_tanh_32x32 or "
                 "$JAXVERIFY_WEIGHTS)")
+
+
+def exit_codes_epilog(negative: str) -> str:
+    """The exit codes of a subcommand for its ``--help``; ``negative`` says when it exits 1."""
+    return (f"exit codes: 0 success; 1 {negative}; 2 usage error; 3 a certificate file failed "
+            f"its re-check and was refused (validate, simulate --certificate); 130 interrupted "
+            f"(Ctrl-C; what was complete is kept)")
 
 
 class CLIError(Exception):
@@ -78,15 +92,55 @@ def load_network(weights: str | None, u_max: float | None):
         raise CLIError("--weights", str(exc)) from None
 
 
-def read_certificate(path: str, flag: str = "--certificate"):
-    """The :class:`~jaxverify.certificates.Certificate` in the JSON file ``path``."""
-    from jaxverify.certificates import Certificate
-
+def read_document(path: str, flag: str) -> dict:
+    """The JSON object in the file ``path``."""
     try:
         doc = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
         raise CLIError(flag, f"cannot read {path} as JSON: {exc}") from None
-    try:
-        return Certificate.from_json_dict(doc)
-    except JaxVerifyError as exc:
-        raise CLIError(flag, str(exc)) from None
+    if not isinstance(doc, dict):
+        raise CLIError(flag, f"expected a JSON object in {path}, got {type(doc).__name__}")
+    return doc
+
+
+class CertificateRefused(Exception):
+    """A certificate that failed :func:`~jaxverify.certificates.check_certificate` (exit 3)."""
+
+
+TRUST_HELP = ("use the certificate without re-checking it first (by default every LMI is "
+              "re-evaluated and a certificate that fails is refused with exit code 3); the "
+              "output records that it was not checked")
+
+
+def read_certificate(path: str, weights: str | None = None, *, trust: bool = False,
+                     refuse: bool = True, flag: str = "--certificate"):
+    """``(certificate, network, check)`` of the certificate file ``path``: the network from
+    ``weights`` (default the recorded path) with the recorded ``u_max``, and the report of
+    :func:`~jaxverify.certificates.check_certificate` (None with ``trust``).
+
+    Raises:
+        CLIError: The file is not a certificate, or the network cannot be loaded.
+        CertificateRefused: The check failed and ``refuse`` is True.
+    """
+    import jax
+
+    from jaxverify.certificates import Certificate, check_certificate
+
+    doc = read_document(path, flag)
+    with jax.enable_x64(True):
+        try:
+            cert = Certificate.from_json_dict(doc)
+        except JaxVerifyError as exc:
+            raise CLIError(flag, str(exc)) from None
+        net, _ = load_network(weights or cert.settings.get("weights"), cert.settings.get("u_max"))
+        report = None if trust else check_certificate(cert, net, doc=doc)
+    if refuse and report is not None and not report.ok:
+        raise CertificateRefused(f"{path} failed the check: {report.first_failure} (see "
+                                 f"`jaxverify check {path}`; --trust-certificate uses it anyway)")
+    return cert, net, report
+
+
+def check_record(report) -> dict:
+    """What a command's output records about the certificate check (None: trusted)."""
+    return {"trusted_without_check": True} if report is None else {
+        "trusted_without_check": False, **report.to_json_dict()}

@@ -1,21 +1,37 @@
 """``jaxverify certify``: the certificate SDP from the command line (see :mod:`jaxverify.cli`).
 
 Single run: prints one table row and the reasons why the result is not sound, writes the
-certificate JSON. ``--grid NAME=V1,V2`` (repeatable): the product of the values, one progress
-line and one JSON line per point as it finishes (a crash keeps what finished); a setting error
-at one point is recorded for that point and the exit code is 2. ``--search-delta-rho LO,HI``:
+certificate JSON (atomically); exit code 1 when it is not verified. ``--grid NAME=V1,V2``
+(repeatable): the product of the values, one progress line and one JSON line per point as it
+finishes, appended to the ``--json`` file under a lock (a crash or Ctrl-C keeps what finished);
+a setting error at one point is recorded for that point and the exit code is 2, else 1 when no
+point verified. ``--search-delta-rho LO,HI``:
 :func:`~jaxverify.certificates.largest_certified_roa`, one JSON line per evaluation and a
 final ``{"kind": "search", ...}`` line.
 """
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+import contextlib
 
 import numpy as np
 
-from jaxverify.cli._common import EXIT_USAGE, WEIGHTS_HELP, CLIError, load_network, parse_floats
+from jaxverify.cli._common import (
+    EXIT_NEGATIVE,
+    EXIT_USAGE,
+    WEIGHTS_HELP,
+    CLIError,
+    exit_codes_epilog,
+    load_network,
+    parse_floats,
+)
+from jaxverify.cli._output import (
+    PLOT_SUFFIXES,
+    JsonLinesSink,
+    check_output_path,
+    interrupted,
+    write_json_atomic,
+)
 from jaxverify.errors import JaxVerifyError
 
 GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2",
@@ -28,6 +44,8 @@ def add_parser(sub) -> None:
         help="compute an LMI certificate (ellipsoidal RoA) for periodic / event- / self-triggered",
         description="Solve the certificate SDP for the pendulum loop (Theorem 1 for etc, Theorem 2 "
                     "for stc, Yin et al. 2022 for periodic) and report the certified ellipsoid.",
+        epilog=exit_codes_epilog("no verified certificate (single run), no point verified "
+                                 "(--grid, --search-delta-rho)"),
     )
     p.add_argument("--scheme", choices=("periodic", "etc", "stc"), default="etc",
                    help="periodic: sampling at every step (baseline); etc: Theorem 1; stc: Theorem 2")
@@ -80,9 +98,11 @@ def add_parser(sub) -> None:
                    help="search delta_rho in [LO, HI] for the largest certified ellipsoid")
     p.add_argument("--search-tol", type=float, default=0.01, help="bracket width of the search")
     p.add_argument("--json", default=None,
-                   help="single run: the certificate as JSON; --grid / --search: JSON lines, one "
-                        "per finished point (written as each finishes)")
-    p.add_argument("--plot", default=None, help="ellipses and region lines (.png)")
+                   help="single run: the certificate as JSON (replaced atomically); --grid / "
+                        "--search: JSON lines, one per finished point, appended as each "
+                        "finishes (existing rows are kept; one writer at a time, by file lock)")
+    p.add_argument("--plot", default=None,
+                   help="ellipses and region lines (.png, .pdf or .svg)")
     p.set_defaults(handler=run)
 
 
@@ -120,10 +140,28 @@ def _parse_solver_opts(items: list[str]) -> dict:
 
 
 def run(args) -> int:
-    """``jaxverify certify``: one point, a grid, or a search over delta_rho."""
-    import jax
+    """``jaxverify certify``: one point, a grid, or a search over delta_rho.
 
+    The output paths are checked first; the ``--json`` file of a grid or a search is appended
+    to under a lock (:class:`~jaxverify.cli._output.JsonLinesSink`). Ctrl-C keeps the rows
+    written so far and exits 130.
+    """
+    many = bool(args.grid or args.search_delta_rho)
+    json_path = check_output_path("--json", args.json, what="JSON-lines file" if many else "file")
+    check_output_path("--plot", args.plot, PLOT_SUFFIXES)
+    sink = JsonLinesSink(json_path) if many and json_path is not None else None
+    try:
+        return _run(args, sink)
+    except KeyboardInterrupt:
+        if sink is not None:
+            return interrupted(f"kept {sink.written} completed points in {sink.path}")
+        return interrupted("certify stopped before it finished")
+
+
+def _run(args, sink: JsonLinesSink | None) -> int:
     import inspect
+
+    import jax
 
     from jaxverify.certificates import CERTIFY, certificate_summary
     from jaxverify.certificates.schemes import DEFAULT_EPS
@@ -183,7 +221,8 @@ def run(args) -> int:
             return fn(loop, net, **kwargs)
 
         if grid or search is not None:
-            return _run_many(args, certify, grid, search, net, loop)
+            with sink if sink is not None else contextlib.nullcontext():
+                return _run_many(args, certify, grid, search, net, loop, sink)
         cert = certify({})
     rows = [("", certificate_summary(cert))]
     _print_table(rows)
@@ -192,24 +231,16 @@ def run(args) -> int:
     for reason in cert.unsound_reasons:
         print(f"unsound: {reason}")
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(cert.to_json_dict(), indent=1))
-        print(f"wrote {out}")
+        print(f"wrote {write_json_atomic(args.json, cert.to_json_dict(), indent=1)}")
     _maybe_plot(args, [cert], net, loop)
-    return 0
+    return 0 if cert.verified else EXIT_NEGATIVE
 
 
-def _run_many(args, certify, grid, search, net, loop) -> int:
+def _run_many(args, certify, grid, search, net, loop, sink: JsonLinesSink | None) -> int:
     import itertools
 
     from jaxverify.certificates import certificate_summary, largest_certified_roa
 
-    sink = None
-    if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        sink = path.open("w")
     rows, certs, errors = [], [], 0
 
     def run_point(overrides, index, total):
@@ -231,40 +262,37 @@ def _run_many(args, certify, grid, search, net, loop) -> int:
             record["certificate"] = cert.to_json_dict()
             print(f"[{index}/{total}] {label}: {summary['status']}", flush=True)
         if sink is not None:
-            sink.write(json.dumps(record) + "\n")
-            sink.flush()
+            sink.write(record)
         return cert
 
-    try:
-        if grid:
-            names = [n for n, _ in grid]
-            points = list(itertools.product(*[v for _, v in grid]))
-            for i, values in enumerate(points, start=1):
-                run_point(dict(zip(names, values)), i, len(points))
-        else:
-            counter = itertools.count(1)
-            result = largest_certified_roa(
-                lambda r: run_point({"delta_rho": r}, next(counter), "?"), search[0], search[1],
-                tol=args.search_tol)
-            best = result.best
-            summary = {"kind": "search", "lo": search[0], "hi": search[1],
-                       "tol_achieved": result.tol_achieved, "feasible_max": result.feasible_max,
-                       "best_delta_rho": None if best is None else best.settings["delta_rho"],
-                       "best_area": None if best is None else best.ellipsoid.volume,
-                       "evaluations": len(result.trace)}
-            if sink is not None:
-                sink.write(json.dumps(summary) + "\n")
-            print(f"search: best delta_rho = {summary['best_delta_rho']}, area = "
-                  f"{summary['best_area']}, tolerance achieved {result.tol_achieved:.3g}")
-            certs = [best] if best is not None else []
-    finally:
+    if grid:
+        names = [n for n, _ in grid]
+        points = list(itertools.product(*[v for _, v in grid]))
+        for i, values in enumerate(points, start=1):
+            run_point(dict(zip(names, values)), i, len(points))
+    else:
+        counter = itertools.count(1)
+        result = largest_certified_roa(
+            lambda r: run_point({"delta_rho": r}, next(counter), "?"), search[0], search[1],
+            tol=args.search_tol)
+        best = result.best
+        summary = {"kind": "search", "lo": search[0], "hi": search[1],
+                   "tol_achieved": result.tol_achieved, "feasible_max": result.feasible_max,
+                   "best_delta_rho": None if best is None else best.settings["delta_rho"],
+                   "best_area": None if best is None else best.ellipsoid.volume,
+                   "evaluations": len(result.trace)}
         if sink is not None:
-            sink.close()
+            sink.write(summary)
+        print(f"search: best delta_rho = {summary['best_delta_rho']}, area = "
+              f"{summary['best_area']}, tolerance achieved {result.tol_achieved:.3g}")
+        certs = [best] if best is not None else []
     _print_table(rows)
     if sink is not None:
-        print(f"wrote {args.json}")
+        print(f"wrote {sink.path}")
     _maybe_plot(args, certs, net, loop)
-    return EXIT_USAGE if errors else 0
+    if errors:
+        return EXIT_USAGE
+    return 0 if any(c.verified for c in certs) else EXIT_NEGATIVE
 
 
 def _fmt(value, spec):

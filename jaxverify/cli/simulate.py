@@ -1,21 +1,27 @@
 """``jaxverify simulate``: the pendulum loop under periodic, event-triggered or self-triggered
-sampling; prints the transmission counts, writes JSON and a figure."""
+sampling; prints the transmission counts, writes JSON (atomically) and a figure."""
 
 from __future__ import annotations
-
-import json
-from pathlib import Path
 
 import numpy as np
 
 from jaxverify.cli._common import (
     WEIGHTS_HELP,
     CLIError,
+    exit_codes_epilog,
     load_network,
     parse_spd,
     parse_states,
     parse_varthetas,
+    TRUST_HELP,
+    check_record,
     read_certificate,
+)
+from jaxverify.cli._output import (
+    PLOT_SUFFIXES,
+    check_output_path,
+    interrupted,
+    write_json_atomic,
 )
 from jaxverify.errors import JaxVerifyError
 
@@ -25,6 +31,7 @@ def add_parser(sub) -> None:
         "simulate",
         help="simulate the pendulum loop under periodic / event- / self-triggered sampling",
         description="Simulate the paper's pendulum loop (Section 5) and count transmissions.",
+        epilog=exit_codes_epilog("not used (simulate gives no verdict)"),
     )
     p.add_argument("--scheme", choices=("periodic", "etc", "stc"), default="etc",
                    help="periodic sampling, dynamic event trigger (ets1), or self trigger (sts1)")
@@ -54,8 +61,11 @@ def add_parser(sub) -> None:
     p.add_argument("--certificate", default=None, metavar="CERT.json",
                    help="take the scheme, Xi1, Xi2, eps1, eps2, mu, g, s_max, umax and the IQC "
                         "filter from a `jaxverify certify` certificate (overrides those flags)")
-    p.add_argument("--json", default=None, help="write the runs as JSON here")
-    p.add_argument("--plot", default=None, help="write a figure of the runs here (.png)")
+    p.add_argument("--trust-certificate", action="store_true", help=TRUST_HELP)
+    p.add_argument("--json", default=None,
+                   help="write the runs as JSON here (replaced atomically)")
+    p.add_argument("--plot", default=None,
+                   help="write a figure of the runs here (.png, .pdf or .svg)")
     p.set_defaults(handler=run)
 
 
@@ -70,7 +80,9 @@ def apply_certificate(args) -> None:
 
     from jaxverify.certificates import filter_profile, loop_from_settings, trigger_from_certificate
 
-    cert = read_certificate(args.certificate)
+    cert, _, check = read_certificate(args.certificate, args.weights,
+                                      trust=args.trust_certificate)
+    args.certificate_check = check_record(check)
     st = cert.settings
     with jax.enable_x64(True):
         try:
@@ -92,6 +104,16 @@ def apply_certificate(args) -> None:
 
 
 def run(args) -> int:
+    """``jaxverify simulate``; the output paths are checked first, Ctrl-C exits 130."""
+    check_output_path("--json", args.json)
+    check_output_path("--plot", args.plot, PLOT_SUFFIXES)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        return interrupted("simulate stopped before it finished")
+
+
+def _run(args) -> int:
     import jax
     import jax.numpy as jnp
 
@@ -137,10 +159,7 @@ def run(args) -> int:
         runs = _runs_from_trajectory(traj, args, varthetas, x0s, weights_path)
     _print_runs(runs)
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps([r["record"] for r in runs], indent=2))
-        print(f"wrote {out}")
+        print(f"wrote {write_json_atomic(args.json, [r['record'] for r in runs])}")
     if args.plot:
         from jaxverify.plots import plot_simulation, save_figure
 
@@ -166,6 +185,8 @@ def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict
         "s_max": args.s_max, "umax": args.umax if args.umax > 0 else None,
         "alpha_update": args.alpha_update, "profile": args.profile, "weights": str(weights_path),
         "converge_tol": args.converge_tol,
+        "certificate": args.certificate,
+        "certificate_check": getattr(args, "certificate_check", None),
     }
     runs = []
     for iv in range(eta.shape[0]):

@@ -3,24 +3,36 @@
 Rebuilds the loop and the network from the certificate's settings, runs
 :func:`jaxverify.validation.validate_certificate` (Monte-Carlo in the ellipsoid, empirical RoA on
 a grid, with ``--falsify`` the gradient falsifier, and with ``--diagnose`` the proof diagnosis
-of their counterexamples), prints what failed, writes JSON and with ``--plot`` a figure
-(:func:`jaxverify.plots.plot_validation`).
+of their counterexamples), prints what failed, writes JSON (atomically) and with ``--plot`` a
+figure (:func:`jaxverify.plots.plot_validation`); exit code 1 when the verdict is FAILED.
 """
 
 from __future__ import annotations
 
 import importlib.util
-import json
-from pathlib import Path
 
-from jaxverify.cli._common import CLIError, load_network, read_certificate
+from jaxverify.cli._common import (
+    EXIT_NEGATIVE,
+    CLIError,
+    exit_codes_epilog,
+    TRUST_HELP,
+    check_record,
+    read_certificate,
+)
+from jaxverify.cli._output import (
+    PLOT_SUFFIXES,
+    check_output_path,
+    interrupted,
+    write_json_atomic,
+)
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         "validate", help="test a certificate by Monte-Carlo simulation and a falsifier",
         description="Sample the certified ellipsoid, simulate the certified scheme, report "
-                    "divergence and premise violations, the empirical RoA, and counterexamples.")
+                    "divergence and premise violations, the empirical RoA, and counterexamples.",
+        epilog=exit_codes_epilog("the verdict is FAILED"))
     p.add_argument("--certificate", required=True, help="certificate JSON from jaxverify certify")
     p.add_argument("--samples", type=int, default=1_000_000, help="initial states sampled")
     p.add_argument("--steps", type=int, default=2000, help="steps per rollout")
@@ -36,15 +48,27 @@ def add_parser(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed")
     p.add_argument("--chunk-size", type=int, default=20_000, help="initial states per batch")
     p.add_argument("--weights", default=None, help="network weights (default: from the certificate)")
-    p.add_argument("--json", default=None, help="write the report here")
+    p.add_argument("--trust-certificate", action="store_true", help=TRUST_HELP)
+    p.add_argument("--json", default=None, help="write the report here (replaced atomically)")
     p.add_argument("--plot", default=None, metavar="OUT.png",
-                   help="write a figure here: the certified ellipse, the empirical RoA grid, "
-                        "sample trajectories from the boundary with their transmissions, the "
-                        "region and range lines, and counterexample initial states")
+                   help="write a figure here (.png, .pdf or .svg): the certified ellipse, the "
+                        "empirical RoA grid, sample trajectories from the boundary with their "
+                        "transmissions, the region and range lines, and counterexample initial "
+                        "states")
     p.set_defaults(handler=run)
 
 
 def run(args) -> int:
+    """``jaxverify validate``; the output paths are checked first, Ctrl-C exits 130."""
+    check_output_path("--json", args.json)
+    check_output_path("--plot", args.plot, PLOT_SUFFIXES)
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        return interrupted("validate stopped before it finished")
+
+
+def _run(args) -> int:
     import jax
 
     from jaxverify.certificates import loop_from_settings
@@ -60,16 +84,17 @@ def run(args) -> int:
         raise CLIError("--plot", "the figure needs matplotlib, which is not installed "
                                  "(pip install matplotlib)")
     with jax.enable_x64(True):
-        cert = read_certificate(args.certificate)
-        net, _ = load_network(args.weights or cert.settings.get("weights"), cert.settings.get("u_max"))
+        cert, net, check = read_certificate(args.certificate, args.weights,
+                                            trust=args.trust_certificate)
         loop = loop_from_settings(cert.settings)
         report = validate_certificate(
             cert, loop, net, key=jax.random.key(args.seed), samples=args.samples, steps=args.steps,
             boundary_fraction=args.boundary_fraction, grid=args.grid, falsify=args.falsify,
             chunk_size=args.chunk_size, progress=True, diagnose=args.diagnose)
-    out = report.to_json_dict()
+    out = {**report.to_json_dict(), "certificate_check": check_record(check)}
     print(f"certificate: {cert.scheme}, profile {cert.profile}, status {cert.status.value}, "
-          f"sound {cert.sound}")
+          f"sound {cert.sound}, " + ("NOT re-checked (--trust-certificate)" if check is None
+                                     else f"re-checked in {check.seconds:.1f} s"))
     print(f"samples {out['samples']} x steps {out['steps']}: converged fraction "
           f"{out['converged_fraction']:.6f}, diverged {out['diverged']}")
     for name, item in out["premise_violations"].items():
@@ -84,13 +109,10 @@ def run(args) -> int:
               f"{out['diagnosis_note'] or counts or 'no examples'}")
     print("survived" if report.survived else "FAILED: " + "; ".join(report.failures))
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(out, indent=2))
-        print(f"wrote {path}")
+        print(f"wrote {write_json_atomic(args.json, out)}")
     if args.plot:
         from jaxverify.plots import plot_validation, save_figure
 
         fig = plot_validation(**figure_data(report, cert, net))
         print(f"wrote {save_figure(fig, args.plot)}")
-    return 0
+    return 0 if report.survived else EXIT_NEGATIVE

@@ -150,3 +150,32 @@ def test_jaxverify_check_command(certificates, tmp_path, capsys):
     save_weights(_net(), tmp_path / "net32")  # the same weights rounded to float32
     code, out, _ = run_cli(capsys, "check", str(good), "--weights", str(tmp_path / "net32"))
     assert code == 1 and "network differs" in out
+
+
+def test_validate_and_simulate_refuse_an_edited_certificate(certificates, tmp_path, capsys):
+    """An untouched certificate is re-checked and used; each of the issue's edits (P x 0.85
+    with delta_rho 0.1 -> 0.3 here 0.3 -> 0.5, Xi1 x 100, a paper certificate relabelled
+    sound) is refused by validate and by simulate --certificate with exit code 3."""
+    with jax.enable_x64(True):
+        save_weights(_net(), tmp_path / "net")
+    weights = str(tmp_path / "net")
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps(certificates["etc"]))
+    code, out, err = run_cli(capsys, "validate", "--certificate", str(good), "--weights", weights,
+                             "--samples", "20", "--steps", "50", "--grid", "0")
+    assert code in (0, 1) and "re-checked in" in out, err
+    edits = {
+        "shrunk": _edit(_edit(certificates["etc"], ("variables", "P"), _scaled(0.85)),
+                        ("settings", "delta_rho"), lambda v: 0.5),
+        "xi1": _edit(certificates["etc"], ("variables", "Xi1"), _scaled(100.0)),
+        "sound": _edit(_edit(certificates["etc_paper"], ("sound",), lambda v: True),
+                       ("unsound_reasons",), lambda v: []),
+    }
+    for name, doc in edits.items():
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(doc))
+        for argv in (("validate", "--certificate", str(path), "--samples", "20", "--steps", "50",
+                      "--grid", "0"),
+                     ("simulate", "--certificate", str(path), "--steps", "50")):
+            code, out, err = run_cli(capsys, *argv, "--weights", weights)
+            assert code == 3 and err.count("\n") == 1 and "refused" in err, (name, argv, err)

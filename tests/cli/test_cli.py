@@ -110,7 +110,10 @@ def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_d
     path.write_text(json.dumps(cert.to_json_dict()))
     from_cert, by_hand = tmp_path / "a.json", tmp_path / "b.json"
     assert main(["simulate", "--certificate", str(path), "--vartheta", "3", "--steps", "200",
-                 "--json", str(from_cert)]) == 0
+                 "--json", str(from_cert)]) == 3  # hand-made: no LMI holds, refused
+    assert "refused" in capsys.readouterr().err
+    assert main(["simulate", "--certificate", str(path), "--trust-certificate", "--vartheta", "3",
+                 "--steps", "200", "--json", str(from_cert)]) == 0
     assert main(["simulate", "--scheme", "etc", "--vartheta", "3", "--steps", "200", "--eps1", "0.01",
                  "--eps2", "0.02", "--mu", "0.1", "--g", "100", "--xi1", "2,0.1;0.1,1",
                  "--xi2", "3,0;0,0.5", "--umax", "0.7", "--profile", "paper",
@@ -118,6 +121,7 @@ def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_d
     a, b = json.loads(from_cert.read_text())[0], json.loads(by_hand.read_text())[0]
     assert a["settings"]["Xi1"] == xi1.tolist() and a["settings"]["eps2"] == 0.02
     assert a["settings"]["profile"] == "paper" and a["settings"]["umax"] == 0.7
+    assert a["settings"]["certificate_check"] == {"trusted_without_check": True}
     assert a["transmission_steps"] == b["transmission_steps"] and a["x_final"] == b["x_final"]
     bad = tmp_path / "bad.json"
     bad.write_text("{}")

@@ -46,7 +46,7 @@ def _stable_certificate(tmp_path, flipped=False):
 
 def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
     cert_path, out_path = _stable_certificate(tmp_path), tmp_path / "report.json"
-    code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
+    code = main(["validate", "--certificate", str(cert_path), "--trust-certificate", "--samples", "200", "--steps", "300",
                  "--grid", "9", "--chunk-size", "100", "--json", str(out_path)])
     out = capsys.readouterr().out
     assert code == 0, out
@@ -56,6 +56,7 @@ def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
     assert out.splitlines()[-2] == "survived", out  # the verdict, then "wrote ..."
     assert "FAILED" not in out
     assert report["diagnosis"] is None and report["diagnosis_summary"] is None  # no --diagnose
+    assert report["certificate_check"] == {"trusted_without_check": True}
     assert "proof diagnosis" not in out
 
 
@@ -64,10 +65,10 @@ def test_validate_cli_diagnose(tmp_path, capsys, x64, flipped):
     """--diagnose adds the proof diagnosis: the stable loop has no counterexample to trace; the
     flipped one has, each skipped (this hand-built certificate lacks Theorem 1's T_i, N_i, ..)."""
     cert_path, out_path = _stable_certificate(tmp_path, flipped), tmp_path / "report.json"
-    code = main(["validate", "--certificate", str(cert_path), "--samples", "200", "--steps", "300",
+    code = main(["validate", "--certificate", str(cert_path), "--trust-certificate", "--samples", "200", "--steps", "300",
                  "--grid", "0", "--chunk-size", "100", "--diagnose", "--json", str(out_path)])
     out = capsys.readouterr().out
-    assert code == 0, out
+    assert code == (1 if flipped else 0), out  # FAILED exits 1
     report = json.loads(out_path.read_text())
     assert report["diagnosis_note"] == "" and report["empirical_roa"] is None
     verdicts = [line for line in out.splitlines() if line == "survived" or line.startswith("FAILED: ")]
@@ -86,7 +87,8 @@ def test_validate_cli_diagnose(tmp_path, capsys, x64, flipped):
 
 def test_validate_cli_plot(tmp_path, capsys, x64):
     png = tmp_path / "figs" / "validation.png"
-    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)), "--samples",
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)), "--trust-certificate",
+                 "--samples",
                  "200", "--steps", "300", "--grid", "21", "--chunk-size", "100", "--plot",
                  str(png)])
     out = capsys.readouterr().out
@@ -113,3 +115,14 @@ def test_validate_cli_bad_certificate(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--certificate" in err and len(err.strip().splitlines()) == 1
     assert main(["validate", "--certificate", str(tmp_path / "absent.json")]) == EXIT_USAGE
+
+
+def test_validate_refuses_a_certificate_that_fails_its_check(tmp_path, capsys, x64):
+    """The hand-made certificate has no Theorem 1 variables (T_i, N_i, ..) and no network hash:
+    without --trust-certificate it is refused before any simulation, exit 3, one line."""
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)), "--samples",
+                 "10", "--steps", "10", "--grid", "0"])
+    err = capsys.readouterr().err
+    assert code == 3 and "refused" in err and "--trust-certificate" in err
+    assert len(err.strip().splitlines()) == 1
+
