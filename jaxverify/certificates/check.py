@@ -2,14 +2,15 @@
 14). :func:`check_certificate` rebuilds the problem from the certificate's recorded settings
 and the network it is given, evaluates every LMI and sign constraint at the recorded
 variables in float64 (the same check as after a solve), recomputes the derived fields (P1,
-ellipsoid, area, trace, the LMI margins, sound and the reasons) and compares the network with
-the recorded content hash. It is a library function, fast next to a solve, so that ``validate``,
+ellipsoid, area, trace, the LMI margins, sound and the reasons, the claim with the bounds it
+relies on) and compares the network with the recorded content hash. It is a library function, fast next to a solve, so that ``validate``,
 ``simulate --certificate``, ``jaxverify check`` and a training loop all use the same one.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -69,6 +70,11 @@ class CheckReport:
     def to_json_dict(self) -> dict[str, Any]:
         return {"ok": self.ok, "failures": list(self.failures),
                 "lmi_max_eig": dict(self.lmi_max_eig), "seconds": self.seconds}
+
+
+def _jsonable(value):
+    """``value`` as it reads back from JSON (tuples become lists, floats stay exact)."""
+    return json.loads(json.dumps(value))
 
 
 def _close(a, b, rtol: float = DERIVED_RTOL) -> bool:
@@ -216,5 +222,9 @@ def check_certificate(cert: Certificate, net, *, loop=None,
                             f"{problem.unsound_reasons[0]}")
         else:
             failures.append("unsound_reasons differ from those of the rebuilt problem")
+    if _jsonable(cert.claim) != _jsonable(problem.claim):
+        differ = sorted(k for k in set(cert.claim) | set(problem.claim)
+                        if _jsonable(cert.claim.get(k)) != _jsonable(problem.claim.get(k)))
+        failures.append(f"claim differs from the rebuilt problem's (in {differ})")
     failures += _derived_failures(cert, doc, int(problem.n))
     return done()

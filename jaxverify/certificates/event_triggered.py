@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxverify.certificates.problem import (
-    Problem, base_settings, check_common, check_real, check_vartheta, default_options, setup,
-    xi_ratio_lmis,
+    Problem, base_settings, check_common, check_real, check_vartheta, claim_of, default_options,
+    setup, xi_ratio_lmis,
 )
 from jaxverify.certificates.objectives import solve_problem
 from jaxverify.certificates.theorem1 import Ma1, Theorem1Structure, decision_shapes
@@ -84,8 +84,9 @@ def build_event_triggered(
                     eps1=e1, eps2=e2, mu=mu_, g=g_, saturation_mode=saturation,
                     r9_r10="corrected" if profile == "sound" else "printed", xi_ratio=xi_ratio,
                     alpha_update="reset", **valid_info)
-    return Problem("event_triggered", profile, spec_from_shapes(decision_shapes(struct)),
-                       tuple(lmis + valid), int(loop.n), settings, tuple(reasons))
+    spec = spec_from_shapes(decision_shapes(struct))
+    return Problem("event_triggered", profile, spec, tuple(lmis + valid), int(loop.n), settings,
+                   tuple(reasons), claim_of("event_triggered", settings, tuple(reasons)))
 
 
 def certify_event_triggered(

@@ -181,4 +181,4 @@ def solve_problem(problem: Problem, objective: str = "trace",
     result = dataclasses.replace(result, solver=solver, timings=timings)
     return Certificate.from_solve(result, scheme=problem.scheme, profile=problem.profile,
                                   settings=problem.settings,
-                                  unsound_reasons=problem.unsound_reasons)
+                                  unsound_reasons=problem.unsound_reasons, claim=problem.claim)

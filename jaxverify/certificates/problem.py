@@ -217,7 +217,10 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
         rho, sigma = rho_o, sigma_o
         info["sectors"] = "caller"
     u_bound = u_bar if net.u_max is None else jnp.minimum(u_bar, net.u_max)
-    info.update(saturation=mode, u_bound=_facts(u_bound), a=int(rho.size))
+    info.update(saturation=mode, u_bound=_facts(u_bound), a=int(rho.size),
+                preactivation_intervals=[[_facts(box.lower), _facts(box.upper)]
+                                         for box in ns.intervals],
+                rho=_facts(rho), sigma=_facts(sigma))
     return NetworkModel(weights, weights[0], rho, sigma, np.full(a1, float(delta_rho)), u_bound,
                         mode, tuple(reasons), info)
 
@@ -269,6 +272,8 @@ class Problem:
         n: plant state size (``P_1`` is the upper-left ``n x n`` block of ``P``).
         settings: JSON-able settings that rebuild the problem.
         unsound_reasons: why a verified result would not be a proof (empty when sound).
+        claim: what a verified result claims, in words, with every bound the proof relies on
+            (:func:`claim_of`).
     """
 
     scheme: str
@@ -278,6 +283,7 @@ class Problem:
     n: int
     settings: Mapping[str, Any]
     unsound_reasons: tuple[str, ...]
+    claim: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def lmi_names(self) -> list[str]:
         """Names of the constraints, in order."""
@@ -302,7 +308,48 @@ def base_settings(loop: Any, net: Any, model: NetworkModel, *, scheme: str, prof
 
 
 def check_sizes(loop: Any, net: Any) -> None:
-    """The network maps ``x in R^n`` to ``u in R^m`` of the loop."""
+    """The network maps ``x in R^n`` to ``u in R^m`` of the loop, through a hidden layer."""
+    if not net.widths:
+        raise ShapeError(f"expected a network with at least one hidden layer (the sector "
+                         f"argument of Lemma 1 needs one), got the single layer W1 of shape "
+                         f"{tuple(net.weights[0].shape)}")
     if net.n != loop.n or net.m != loop.plant.m:
         raise ShapeError(f"expected a network R^{loop.n} -> R^{loop.plant.m}, got "
                          f"R^{net.n} -> R^{net.m}")
+
+
+_STATEMENTS = {
+    "event_triggered": ("under the dynamic event trigger (ets1) with this certificate's Xi1, Xi2 "
+                        "and eps1, eps2, mu, g, for every sequence of check intervals in "
+                        "[vartheta_min, vartheta_max]"),
+    "self_triggered": ("under the self trigger (sts1) with this certificate's Xi1, Xi2 and eps1, "
+                       "eps2, s_max (each inter-transmission interval in [1, s_max])"),
+    "time_triggered": "with the state sampled and sent at every step",
+}
+_SAMPLING_KEYS = {"event_triggered": ("vartheta_min", "vartheta_max", "eps1", "eps2", "mu", "g",
+                                      "alpha_update"),
+                  "self_triggered": ("s_max", "eps1", "eps2"), "time_triggered": ()}
+
+
+def claim_of(scheme: str, settings: Mapping[str, Any], reasons: tuple[str, ...]) -> dict:
+    """What a verified certificate of ``scheme`` with these settings claims (DESIGN item 14),
+    in words, and every bound its proof relies on (from ``settings``, which record them), so
+    that a checker can verify the claim from the file alone."""
+    initial = {"xi": 0.0, **({"alpha": 0.0} if scheme == "event_triggered" else {})}
+    start = "xi(0) = 0, alpha(0) = 0" if scheme == "event_triggered" else "xi(0) = 0"
+    statement = (f"Every trajectory of the loop from x(0) = x0 with x0^T P1 x0 <= 1 "
+                 f"(P1 = variables.P[:n, :n]) and {start}, {_STATEMENTS[scheme]}, stays in the "
+                 f"region the bounds below assume and converges to the origin; V(eta) = "
+                 f"eta^T P eta <= 1 at the sampling instants. "
+                 + ("The proof is complete (profile " + str(settings.get("profile")) + ")."
+                    if not reasons else f"This is NOT a proof: {len(reasons)} unsound choices "
+                                        f"(unsound_reasons)."))
+    relied = ("phi", "delta_rho", "preactivation_intervals", "rho", "sigma", "output_bound",
+              "u_bound", "saturation", "intersample_steps", "omega_bound", "range_bounds", "iqc")
+    return {
+        "statement": statement, "set": "x^T P1 x <= 1", "initial_state": initial,
+        "sampling": {k: settings.get(k) for k in _SAMPLING_KEYS[scheme]},
+        "profile": settings.get("profile"), "sound": not reasons,
+        "relies_on": {k: settings.get(k) for k in relied},
+    }
+

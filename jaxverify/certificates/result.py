@@ -165,6 +165,9 @@ class Certificate:
         message: Human-readable explanation of a non-verified status (may be empty).
         verified: True iff ``status`` is :attr:`Status.VERIFIED`.
         sound: True iff ``unsound_reasons`` is empty.
+        claim: What the certificate claims, in words, and every bound its proof relies on
+            (:func:`~jaxverify.certificates.problem.claim_of`); empty without a verified
+            certificate and in files written before the field existed.
     """
 
     scheme: str
@@ -182,6 +185,7 @@ class Certificate:
     message: str = ""
     verified: bool | None = None
     sound: bool | None = None
+    claim: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         try:
@@ -203,7 +207,7 @@ class Certificate:
             "lmi_max_eig": {k: float(v) for k, v in self.lmi_max_eig.items()},
             "variable_margins": {k: float(v) for k, v in self.variable_margins.items()},
             "solver": dict(self.solver), "timings": dict(self.timings),
-            "settings": dict(self.settings),
+            "settings": dict(self.settings), "claim": dict(self.claim),
             "objective": None if self.objective is None else float(self.objective),
         }
         for name, value in fields.items():
@@ -219,6 +223,7 @@ class Certificate:
         settings: Mapping[str, Any],
         unsound_reasons: tuple[str, ...] = (),
         ellipsoid: Ellipsoid | None = None,
+        claim: Mapping[str, Any] | None = None,
     ) -> Certificate:
         """Builds a certificate from a :class:`~jaxverify.sdp.solve.SolveResult`.
 
@@ -235,6 +240,7 @@ class Certificate:
             lmi_max_eig=result.lmi_max_eig, variable_margins=result.variable_margins,
             ellipsoid=ellipsoid, solver=result.solver, timings=result.timings,
             settings=settings, objective=result.objective, message=message,
+            claim={} if claim is None or result.status is not Status.VERIFIED else claim,
         )
 
     @property
@@ -278,6 +284,7 @@ class Certificate:
             "solver": self.solver,
             "timings": self.timings,
             "settings": self.settings,
+            "claim": self.claim,
             "message": self.message,
         }
         return _jsonable(doc, "certificate")
@@ -314,7 +321,7 @@ class Certificate:
                 lmi_max_eig=doc["lmi_max_eig"], variable_margins=doc["variable_margins"],
                 ellipsoid=ellipsoid, solver=doc["solver"], timings=doc["timings"],
                 settings=doc["settings"], objective=doc["objective"], message=doc["message"],
-                verified=doc["verified"], sound=doc["sound"],
+                verified=doc["verified"], sound=doc["sound"], claim=doc.get("claim") or {},
             )
         except CertificateFormatError:
             raise

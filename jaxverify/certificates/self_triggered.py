@@ -51,8 +51,8 @@ import jax
 import jax.numpy as jnp
 
 from jaxverify.certificates.problem import (
-    Problem, base_settings, check_common, check_real, check_vartheta, default_options, setup,
-    xi_ratio_lmis,
+    Problem, base_settings, check_common, check_real, check_vartheta, claim_of, default_options,
+    setup, xi_ratio_lmis,
 )
 from jaxverify.certificates.objectives import solve_problem
 from jaxverify.certificates.theorem2 import (
@@ -136,8 +136,9 @@ def build_self_triggered(
         r9_r10="corrected" if profile == "sound" else "printed",
         s_term_sign="+" if profile == "sound" else "-", fallback_lmi=profile == "sound",
         ntilde=struct.ntilde, ma2_size=struct.size, xi_ratio=xi_ratio, **valid_info)
-    return Problem("self_triggered", profile, spec_from_shapes(decision_shapes(struct)), tuple(lmis + valid),
-                       int(loop.n), settings, tuple(reasons))
+    spec = spec_from_shapes(decision_shapes(struct))
+    return Problem("self_triggered", profile, spec, tuple(lmis + valid), int(loop.n), settings,
+                   tuple(reasons), claim_of("self_triggered", settings, tuple(reasons)))
 
 
 def certify_self_triggered(

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxverify.certificates.problem import (
-    Problem, base_settings, check_common, default_options, setup,
+    Problem, base_settings, check_common, claim_of, default_options, setup,
 )
 from jaxverify.certificates.validity import validity_lmis
 from jaxverify.certificates.objectives import solve_problem
@@ -101,8 +101,9 @@ def build_time_triggered(
     settings.update(vartheta_min=1, vartheta_max=1, saturation_mode=saturation, **valid_info)
     lmis = (LMI("time_triggered", _TimeTriggered(struct), True, "<=0",
                 (loop, su.weights, jnp.asarray(su.rho), jnp.asarray(su.sigma))), *valid)
-    return Problem("time_triggered", profile, spec_from_shapes(decision_shapes(struct)),
-                       lmis, int(loop.n), settings, tuple(reasons))
+    spec = spec_from_shapes(decision_shapes(struct))
+    return Problem("time_triggered", profile, spec, lmis, int(loop.n), settings,
+                   tuple(reasons), claim_of("time_triggered", settings, tuple(reasons)))
 
 
 def certify_time_triggered(

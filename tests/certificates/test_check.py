@@ -91,6 +91,9 @@ TAMPER = [
     ("hash removed", "periodic", [(("settings", "network_sha256"), lambda v: None)],
      "no network_sha256"),
     ("stc Xi2 x 1e3", "stc", [(("variables", "Xi2"), _scaled(1e3))], ""),
+    ("claim widened", "etc", [(("claim", "relies_on", "phi"), lambda v: 1.0)], "claim differs"),
+    ("claim of any interval", "etc", [(("claim", "sampling", "vartheta_max"), lambda v: 50)],
+     "claim differs"),
 ]
 
 
@@ -179,3 +182,26 @@ def test_validate_and_simulate_refuse_an_edited_certificate(certificates, tmp_pa
                      ("simulate", "--certificate", str(path), "--steps", "50")):
             code, out, err = run_cli(capsys, *argv, "--weights", weights)
             assert code == 3 and err.count("\n") == 1 and "refused" in err, (name, argv, err)
+
+
+def test_the_claim_in_words(certificates):
+    """Each verified certificate states its claim: the set, xi(0) = 0 (and alpha(0) = 0), the
+    sampling it covers, the profile, and the bounds its proof relies on."""
+    etc, paper, stc = certificates["etc"], certificates["etc_paper"], certificates["stc"]
+    claim = etc["claim"]
+    assert "x0^T P1 x0 <= 1" in claim["statement"] and "alpha(0) = 0" in claim["statement"]
+    assert "[vartheta_min, vartheta_max]" in claim["statement"]
+    assert claim["initial_state"] == {"xi": 0.0, "alpha": 0.0} and claim["sound"] is True
+    assert claim["sampling"]["vartheta_min"] == 1 and claim["sampling"]["vartheta_max"] == 3
+    relies = claim["relies_on"]
+    assert relies["phi"] == 0.73 and relies["delta_rho"] == 0.3
+    assert len(relies["preactivation_intervals"]) == 3  # p_1, p_2, the output
+    assert len(relies["rho"]) == len(relies["sigma"]) == 4 + 4 + 1  # hidden + saturation
+    assert relies["intersample_steps"] == 3 and relies["iqc"]
+    assert paper["claim"]["sound"] is False and "NOT a proof" in paper["claim"]["statement"]
+    assert "s_max" in stc["claim"]["statement"] and stc["claim"]["sampling"]["s_max"] == 2
+    with jax.enable_x64(True):
+        infeasible = certify_event_triggered(pendulum(with_sector=True), _net(), **{
+            **ETC, "delta_rho": 5.0})
+    assert infeasible.claim == {}
+
