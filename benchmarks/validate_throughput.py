@@ -59,7 +59,8 @@ def main() -> int:
                    f"--steps {args.steps} --vartheta {args.vartheta} --dtype {args.dtype}",
         "devices": [str(d) for d in jax.devices()], "samples": args.samples, "steps": args.steps,
         "seconds": seconds, "trajectory_steps_per_s": rate,
-        "diverged": rep.diverged.count, "x1_range": rep.x1_range.count,
+        "diverged": rep.diverged.count, "not_converged": rep.not_converged.count,
+        "x1_range": rep.x1_range.count,
         "preactivation": rep.preactivation.count, "input_limit": rep.input_limit.count,
     }
     print(f"{args.samples:,} x {args.steps} ({args.dtype}): {seconds:.1f} s, {rate:,.0f} trajectory-steps/s")

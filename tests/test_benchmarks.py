@@ -30,10 +30,11 @@ def test_validate_throughput_quick(paper_weights_dir):
     result = run_quick("validate_throughput.py", "validate_throughput_float32_quick.json")
     assert result["samples"] == 10_000 and result["steps"] == 200
     assert result["trajectory_steps_per_s"] > 0
-    # the ellipse lies in |x1| <= 0.3 < phi and the loop is stable: no premise violation ...
-    assert result["x1_range"] == 0 and result["preactivation"] == 0
+    # the ellipse lies in |x1| <= 0.3 < phi and the loop is stable: no premise violation and
+    # no divergence ...
+    assert result["x1_range"] == 0 and result["preactivation"] == 0 and result["diverged"] == 0
     # ... but 200 steps (2 s) are too few to reach ||x|| <= 1e-3 from most of it: counted
-    assert 0 < result["diverged"] <= result["samples"]
+    assert 0 < result["not_converged"] <= result["samples"]
 
 
 @pytest.mark.slow

@@ -5,11 +5,21 @@ Rebuilds the loop and the network from the certificate's settings, runs
 a grid, with ``--falsify`` the gradient falsifier, and with ``--diagnose`` the proof diagnosis
 of their counterexamples), prints what failed, writes JSON (atomically) and with ``--plot`` a
 figure (:func:`jaxverify.plots.plot_validation`); exit code 1 when the verdict is FAILED.
+
+Before simulating it prints the size of the run in one line (``validate: N samples x V
+varthetas x S steps = T trajectory-steps, about M MiB per chunk``) and refuses (exit 2) a run
+above the limits: more than ``--max-trajectory-steps`` trajectory-steps (default
+:data:`MAX_TRAJECTORY_STEPS`), more than :data:`MAX_CHUNK_MIB` MiB per chunk (``--chunk-size``)
+or for the full trajectories kept (``--steps``), a grid of more than :data:`MAX_GRID` points per
+axis (:data:`~jaxverify.validation.empirical_roa.MAX_GRID_POINTS` in all). A Ctrl-C after the
+first Monte-Carlo chunk writes the report of what was complete to ``--json``, marked
+``"interrupted": true`` (``samples_completed``, ``interrupted_phase``), and exits 130.
 """
 
 from __future__ import annotations
 
 import importlib.util
+import math
 
 from jaxverify.cli._common import (
     EXIT_NEGATIVE,
@@ -26,6 +36,14 @@ from jaxverify.cli._output import (
     write_json_atomic,
 )
 
+MAX_TRAJECTORY_STEPS = 1e13
+"""Default of ``--max-trajectory-steps``: samples x varthetas x steps, plus the grid's."""
+MAX_CHUNK_MIB = 4096
+"""The most memory one chunk (or the full trajectories kept) may need, estimated, in MiB."""
+MAX_GRID = 2001
+"""The most ``--grid`` points per axis."""
+_MIB = 2 ** 20
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
@@ -34,11 +52,22 @@ def add_parser(sub) -> None:
                     "divergence and premise violations, the empirical RoA, and counterexamples.",
         epilog=exit_codes_epilog("the verdict is FAILED"))
     p.add_argument("--certificate", required=True, help="certificate JSON from jaxverify certify")
-    p.add_argument("--samples", type=int, default=1_000_000, help="initial states sampled")
-    p.add_argument("--steps", type=int, default=2000, help="steps per rollout")
+    p.add_argument("--samples", type=int, default=1_000_000,
+                   help="initial states sampled, generated and simulated chunk by chunk (the "
+                        "samples depend on --seed and --samples only); refused when samples x "
+                        "varthetas x steps, plus the grid's, exceed --max-trajectory-steps")
+    p.add_argument("--steps", type=int, default=2000,
+                   help="steps per rollout (runs not within the convergence tolerance after "
+                        "them are reported as not converged; refused when the full sample "
+                        f"trajectories kept would need more than about {MAX_CHUNK_MIB} MiB)")
+    p.add_argument("--max-trajectory-steps", type=float, default=MAX_TRAJECTORY_STEPS,
+                   help="refuse a run of more trajectory-steps than this (samples x varthetas x "
+                        "steps, plus grid points x varthetas x steps; default %(default).0e)")
     p.add_argument("--boundary-fraction", type=float, default=0.2,
                    help="fraction of the samples on the ellipsoid's boundary")
-    p.add_argument("--grid", type=int, default=201, help="grid points per axis (0: no RoA grid)")
+    p.add_argument("--grid", type=int, default=201,
+                   help=f"grid points per axis, at most {MAX_GRID} (and {MAX_GRID}^2 in all), "
+                        "simulated in chunks of --chunk-size (0: no RoA grid)")
     p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
     p.add_argument("--diagnose", action="store_true",
                    help="event-triggered (Theorem 1) certificates: trace the proof along up to 8 "
@@ -46,10 +75,14 @@ def add_parser(sub) -> None:
                         "the first failing inequality of each (JSON keys diagnosis, "
                         "diagnosis_summary); one NumPy simulation of --steps steps per example")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed")
-    p.add_argument("--chunk-size", type=int, default=20_000, help="initial states per batch")
+    p.add_argument("--chunk-size", type=int, default=20_000,
+                   help="initial states (and grid points) per batch; refused when one chunk "
+                        f"would need more than about {MAX_CHUNK_MIB} MiB")
     p.add_argument("--weights", default=None, help="network weights (default: from the certificate)")
     p.add_argument("--trust-certificate", action="store_true", help=TRUST_HELP)
-    p.add_argument("--json", default=None, help="write the report here (replaced atomically)")
+    p.add_argument("--json", default=None,
+                   help="write the report here (replaced atomically); after a Ctrl-C, the report "
+                        "of what was complete, with \"interrupted\": true")
     p.add_argument("--plot", default=None, metavar="OUT.png",
                    help="write a figure here (.png, .pdf or .svg): the certified ellipse, the "
                         "empirical RoA grid, sample trajectories from the boundary with their "
@@ -68,11 +101,65 @@ def run(args) -> int:
         return interrupted("validate stopped before it finished")
 
 
+def _check_size(args, n_varthetas: int, n: int | None = None, loop=None, net=None) -> str:
+    """Refuses a run above the limits (CLIError naming the flag); returns the estimate line.
+
+    Without ``loop`` (before the certificate is read) only what needs no loop is checked:
+    ``--grid`` per axis and ``samples x steps`` (a lower bound of the trajectory-steps)."""
+    from jaxverify.validation.empirical_roa import MAX_GRID_POINTS
+    from jaxverify.validation.monte_carlo import chunk_bytes, trajectory_bytes
+
+    if args.grid > MAX_GRID:
+        raise CLIError("--grid", f"expected at most {MAX_GRID} grid points per axis, got "
+                                 f"{args.grid}")
+    points = 0 if not args.grid or n is None else args.grid ** n
+    if points > MAX_GRID_POINTS:
+        raise CLIError("--grid", f"expected at most {MAX_GRID_POINTS} grid points in all, got "
+                                 f"{args.grid}^{n} = {points}")
+    mc_steps = args.samples * n_varthetas * args.steps
+    grid_steps = points * n_varthetas * args.steps
+    total = mc_steps + grid_steps
+    if total > args.max_trajectory_steps:
+        flag = "--grid" if grid_steps > mc_steps else "--samples"
+        size = (f"{args.samples} samples" + (f" + {points} grid points" if points else "")
+                + ("" if n is None else f" x {n_varthetas} varthetas")
+                + f" x {args.steps} steps = {total:.3g}"
+                + (" (times the certificate's varthetas)" if n is None else ""))
+        raise CLIError(flag, f"expected at most {args.max_trajectory_steps:.3g} trajectory-steps "
+                             f"(--max-trajectory-steps), got {size}; lower {flag} or "
+                             f"--steps, or raise --max-trajectory-steps")
+    if loop is None:
+        return ""
+    chunk = min(args.chunk_size, max(args.samples, points))
+    per_chunk = chunk_bytes(loop, net, chunk, n_varthetas) / _MIB
+    if per_chunk > MAX_CHUNK_MIB:
+        raise CLIError("--chunk-size", f"expected a chunk of at most about {MAX_CHUNK_MIB} MiB, "
+                                       f"got about {per_chunk:.0f} MiB for {chunk} states x "
+                                       f"{n_varthetas} varthetas; lower --chunk-size")
+    full = trajectory_bytes(loop, net, args.steps) / _MIB
+    if full > MAX_CHUNK_MIB:
+        raise CLIError("--steps", f"expected the full trajectories kept to need at most about "
+                                  f"{MAX_CHUNK_MIB} MiB, got about {full:.0f} MiB for "
+                                  f"{args.steps} steps; lower --steps")
+    grid = f" (+ {points} grid points: {grid_steps:.3g})" if points else ""
+    return (f"validate: {args.samples} samples x {n_varthetas} varthetas x {args.steps} steps = "
+            f"{mc_steps:.3g} trajectory-steps{grid}, about {_mib(per_chunk)} MiB per chunk of "
+            f"{chunk}")
+
+
+def _mib(x: float) -> str:
+    return f"{x:.1f}" if x < 10 else f"{x:.0f}"
+
+
 def _run(args) -> int:
     import jax
 
-    from jaxverify.certificates import loop_from_settings
-    from jaxverify.validation import figure_data, validate_certificate
+    from jaxverify.certificates import loop_from_settings, trigger_from_certificate
+    from jaxverify.validation import (
+        ValidationInterrupted,
+        figure_data,
+        validate_certificate,
+    )
 
     for flag, value, lo in (("--samples", args.samples, 1), ("--steps", args.steps, 1),
                             ("--chunk-size", args.chunk_size, 1), ("--grid", args.grid, 0)):
@@ -80,6 +167,10 @@ def _run(args) -> int:
             raise CLIError(flag, f"expected an integer >= {lo}, got {value}")
     if not 0.0 <= args.boundary_fraction <= 1.0:
         raise CLIError("--boundary-fraction", f"expected a value in [0, 1], got {args.boundary_fraction}")
+    if not (math.isfinite(args.max_trajectory_steps) and args.max_trajectory_steps > 0):
+        raise CLIError("--max-trajectory-steps", f"expected a finite number > 0, got "
+                                                 f"{args.max_trajectory_steps}")
+    _check_size(args, 1)  # before reading (and re-checking) the certificate
     if args.plot and importlib.util.find_spec("matplotlib") is None:
         raise CLIError("--plot", "the figure needs matplotlib, which is not installed "
                                  "(pip install matplotlib)")
@@ -87,16 +178,25 @@ def _run(args) -> int:
         cert, net, check = read_certificate(args.certificate, args.weights,
                                             trust=args.trust_certificate)
         loop = loop_from_settings(cert.settings)
-        report = validate_certificate(
-            cert, loop, net, key=jax.random.key(args.seed), samples=args.samples, steps=args.steps,
-            boundary_fraction=args.boundary_fraction, grid=args.grid, falsify=args.falsify,
-            chunk_size=args.chunk_size, progress=True, diagnose=args.diagnose)
+        _, _, varthetas = trigger_from_certificate(cert, loop)
+        V = 1 if varthetas is None else len(varthetas)
+        print(_check_size(args, V, loop.n, loop, net), flush=True)
+        try:
+            report = validate_certificate(
+                cert, loop, net, key=jax.random.key(args.seed), samples=args.samples,
+                steps=args.steps, boundary_fraction=args.boundary_fraction, grid=args.grid,
+                falsify=args.falsify, chunk_size=args.chunk_size, progress=True,
+                diagnose=args.diagnose)
+        except ValidationInterrupted as exc:
+            return _keep_interrupted(args, exc.report, check)
     out = {**report.to_json_dict(), "certificate_check": check_record(check)}
     print(f"certificate: {cert.scheme}, profile {cert.profile}, status {cert.status.value}, "
           f"sound {cert.sound}, " + ("NOT re-checked (--trust-certificate)" if check is None
                                      else f"re-checked in {check.seconds:.1f} s"))
     print(f"samples {out['samples']} x steps {out['steps']}: converged fraction "
-          f"{out['converged_fraction']:.6f}, diverged {out['diverged']}")
+          f"{out['converged_fraction']:.6f}, not converged {out['not_converged']} (finite, "
+          f"above {out['converge_tol']:g} after {out['steps']} steps), diverged "
+          f"{out['diverged']} (non-finite or |x_i| > {out['diverge_bound']:g})")
     for name, item in out["premise_violations"].items():
         print(f"  premise {name}: {item['count']} ({item['fraction']})")
     print(f"  alpha < 0: {out['alpha_negative']}")
@@ -116,3 +216,14 @@ def _run(args) -> int:
         fig = plot_validation(**figure_data(report, cert, net))
         print(f"wrote {save_figure(fig, args.plot)}")
     return 0 if report.survived else EXIT_NEGATIVE
+
+
+def _keep_interrupted(args, report, check) -> int:
+    """A Ctrl-C after the first Monte-Carlo chunk: the partial report to ``--json``; 130."""
+    mc = report.monte_carlo
+    what = (f"{mc.samples_completed} of {mc.samples} samples, interrupted during "
+            f"{report.interrupted.replace('_', ' ')}")
+    if not args.json:
+        return interrupted(f"validate stopped ({what}); no --json, nothing kept")
+    out = {**report.to_json_dict(), "certificate_check": check_record(check)}
+    return interrupted(f"kept the partial report ({what}) in {write_json_atomic(args.json, out)}")

@@ -5,14 +5,20 @@ combines them (:func:`validate_certificate`)."""
 from jaxverify.validation.diagnosis import DiagnosedExample, diagnose_examples
 from jaxverify.validation.empirical_roa import EmpiricalRoA, empirical_roa
 from jaxverify.validation.falsify import Counterexample, FalsifierReport, falsify
-from jaxverify.validation.monte_carlo import MonteCarloReport, monte_carlo
+from jaxverify.validation.monte_carlo import MonteCarloInterrupted, MonteCarloReport, monte_carlo
 from jaxverify.validation.proof_trace import CHECKS, ProofTrace, proof_trace_event_triggered
-from jaxverify.validation.report import ValidationReport, figure_data, validate_certificate
+from jaxverify.validation.report import (
+    ValidationInterrupted,
+    ValidationReport,
+    figure_data,
+    validate_certificate,
+)
 from jaxverify.validation.sampling import sample_ellipsoid
 
 __all__ = [
     "DiagnosedExample", "diagnose_examples", "EmpiricalRoA", "empirical_roa", "Counterexample",
-    "FalsifierReport", "falsify", "MonteCarloReport", "monte_carlo", "CHECKS", "ProofTrace",
-    "proof_trace_event_triggered", "ValidationReport", "figure_data", "validate_certificate",
+    "FalsifierReport", "falsify", "MonteCarloInterrupted", "MonteCarloReport", "monte_carlo",
+    "CHECKS", "ProofTrace", "proof_trace_event_triggered", "ValidationInterrupted",
+    "ValidationReport", "figure_data", "validate_certificate",
     "sample_ellipsoid",
 ]

@@ -17,7 +17,7 @@ from jaxverify.validation.proof_trace import CHECKS, proof_trace_event_triggered
 
 DIAGNOSIS_SCALE_RTOL = 1e-12  # x0 just outside the ellipse (round-off) is scaled in by at most this
 DIAGNOSIS_ONLY_THEOREM1 = "proof diagnosis implemented for Theorem 1 only"
-MC_KINDS = ("diverged", "x1_range", "preactivation", "input_limit", "alpha_negative")
+MC_KINDS = ("diverged", "not_converged", "x1_range", "preactivation", "input_limit", "alpha_negative")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,8 +110,8 @@ def diagnose_examples(report, cert: Certificate, loop, net, *, steps: int,
     """Theorem 1's proof traced along the report's counterexamples: which inequality fails first.
 
     Takes up to ``limit`` distinct ``(x0, vartheta)`` runs, first the falsifier's confirmed
-    counterexamples, then the Monte-Carlo worst examples (diverged, then the premise
-    violations and ``alpha < 0``), and runs
+    counterexamples, then the Monte-Carlo worst examples (diverged, not converged, then the
+    premise violations and ``alpha < 0``), and runs
     :func:`~jaxverify.validation.proof_trace.proof_trace_event_triggered` on each for ``steps`` steps (one
     NumPy simulation per run). An ``x0`` outside the ellipse by at most
     :data:`DIAGNOSIS_SCALE_RTOL` relative is scaled onto it; one further out, or a run the

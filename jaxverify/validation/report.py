@@ -9,8 +9,9 @@ This module checks all of them on simulations, separately (the first two live in
 :mod:`jaxverify.validation.monte_carlo` and :mod:`jaxverify.validation.empirical_roa`):
 
 * :func:`~jaxverify.validation.monte_carlo.monte_carlo`: many initial states in ``E`` (a fraction exactly on its boundary), every
-  ``vartheta`` of the certified range, summary-mode rollouts; counts divergence and each
-  premise violation, with the worst examples re-simulated in full to find the step;
+  ``vartheta`` of the certified range, summary-mode rollouts, chunk by chunk; counts divergence,
+  non-convergence within ``steps`` and each premise violation, with the worst examples
+  re-simulated in full to find the step;
 * :func:`~jaxverify.validation.empirical_roa.empirical_roa`: a grid over a box around ``E``; the converged fraction gives an
   empirical RoA area and the certificate's conservatism ``area(E) / empirical area``;
 * :func:`~jaxverify.validation.falsify.falsify`: gradient ascent on violation scores from many starts;
@@ -22,6 +23,9 @@ This module checks all of them on simulations, separately (the first two live in
 
 Runs are counted per ``(vartheta, x0)`` pair; ``states`` counts the initial states that fail
 for at least one ``vartheta``. The equilibrium is ``x* = 0`` (bias-free networks).
+
+A Ctrl-C during :func:`validate_certificate` after the first Monte-Carlo chunk raises
+:class:`ValidationInterrupted`, which carries the report of what was complete.
 """
 
 from __future__ import annotations
@@ -40,19 +44,29 @@ from jaxverify.validation.diagnosis import diagnose_examples, diagnosis_note, di
 from jaxverify.validation.empirical_roa import EmpiricalRoA, empirical_roa
 from jaxverify.validation.falsify import FalsifierReport
 from jaxverify.validation.falsify import falsify as run_falsifier
-from jaxverify.validation.monte_carlo import MonteCarloReport, SampleTrajectories, monte_carlo
+from jaxverify.validation.monte_carlo import (
+    MonteCarloInterrupted,
+    MonteCarloReport,
+    SampleTrajectories,
+    monte_carlo,
+)
 
-
+PHASES = ("monte_carlo", "empirical_roa", "falsifier", "diagnosis")
+"""The phases of :func:`validate_certificate`, in order (``ValidationReport.interrupted``)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class ValidationReport:
-    """Outcome of :func:`validate_certificate`. ``survived`` is False when any run diverged,
-    left the local-validity region, exceeded the unmodelled input limit, had ``alpha < 0``,
-    a grid point inside the ellipsoid did not converge, or the falsifier confirmed a
-    violation; ``failures`` says which. Figure data: ``grid_mask``, ``trajectories``.
+    """Outcome of :func:`validate_certificate`. ``survived`` is False when any run diverged
+    or did not converge within ``steps``, left the local-validity region, exceeded the
+    unmodelled input limit, had ``alpha < 0``, a grid point inside the ellipsoid did not
+    converge, or the falsifier confirmed a violation (``failures`` says which), and when the
+    validation was interrupted. Figure data: ``grid_mask``, ``trajectories``.
     ``diagnosis``: :func:`diagnose_examples` when asked for (else None), with
-    ``diagnosis_note`` saying why it is empty for a scheme it does not cover."""
+    ``diagnosis_note`` saying why it is empty for a scheme it does not cover.
+    ``interrupted``: None, or the phase (:data:`PHASES`) a Ctrl-C stopped; the report then
+    holds the phases before it, and with ``"monte_carlo"`` the chunks completed
+    (``monte_carlo.samples_completed``)."""
 
     scheme: str
     certificate_status: str
@@ -66,10 +80,11 @@ class ValidationReport:
     converge_tol: float
     diagnosis: tuple | None = None
     diagnosis_note: str = ""
+    interrupted: str | None = None
 
     @property
     def survived(self) -> bool:
-        return not self.failures
+        return not self.failures and self.interrupted is None
 
     @property
     def grid_mask(self):
@@ -84,11 +99,16 @@ class ValidationReport:
         return {
             "scheme": self.scheme, "certificate_status": self.certificate_status,
             "certificate_sound": self.certificate_sound, "survived": self.survived,
-            "failures": list(self.failures), "samples": mc.samples, "steps": mc.steps,
+            "failures": list(self.failures),
+            "interrupted": self.interrupted is not None, "interrupted_phase": self.interrupted,
+            "samples": mc.samples, "samples_completed": mc.samples_completed, "steps": mc.steps,
             "runs": mc.runs, "varthetas": None if mc.varthetas is None else list(mc.varthetas),
             "boundary_fraction": self.boundary_fraction, "converge_tol": self.converge_tol,
+            "diverge_bound": mc.diverge_bound,
             "converged_fraction": mc.converged_fraction, "diverged": mc.diverged.count,
             "divergence": mc.diverged.to_json_dict(),
+            "not_converged": mc.not_converged.count,
+            "not_converged_detail": mc.not_converged.to_json_dict(),
             "premise_violations": {k: getattr(mc, k).to_json_dict()
                                    for k in ("x1_range", "preactivation", "input_limit")},
             "alpha_negative": mc.alpha_negative.count,
@@ -125,6 +145,8 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
 
     Raises:
         CertificateFormatError: a needed field is missing or does not fit the loop.
+        ValidationInterrupted: Ctrl-C after the first Monte-Carlo chunk, with the report of
+            what was complete (before it: the plain KeyboardInterrupt).
     """
     t0 = time.perf_counter()
     scheme, trigger, varthetas = trigger_from_certificate(cert, loop)
@@ -140,23 +162,77 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
     u_max = None if cert.settings.get("saturation") == "modelled" else net.u_max
     k_mc, k_f = jax.random.split(key)
     P1 = P[:n, :n]
-    mc = monte_carlo(loop, net, trigger, P1, key=k_mc, samples=samples, steps=steps,
-                     boundary_fraction=boundary_fraction, varthetas=varthetas, p_bar=p_bar,
-                     phi=phi, u_max_assumed=u_max, converge_tol=converge_tol,
-                     chunk_size=chunk_size, progress=progress, n_worst=n_worst,
-                     n_trajectories=n_trajectories)
-    roa = None if not grid else empirical_roa(
-        loop, net, trigger, P1, grid=grid, steps=steps, varthetas=varthetas,
-        converge_tol=converge_tol, chunk_size=chunk_size, progress=progress)
-    t_roa = time.perf_counter()
-    fal = None if not falsify else run_falsifier(
-        loop, net, trigger, P, P1, key=k_f, starts=falsify_starts,
-        iterations=falsify_iterations, learning_rate=learning_rate, p_bar=p_bar, phi=phi,
-        steps=min(int(falsify_steps), int(steps)), varthetas=varthetas, progress=progress)
+    parts = {"mc": None, "roa": None, "fal": None, "diagnosis": None}
+    times = {"monte_carlo_s": 0.0, "empirical_roa_s": 0.0, "falsifier_s": 0.0,
+             "diagnosis_s": 0.0}
+
+    def report(interrupted=None):
+        mc, roa, fal = parts["mc"], parts["roa"], parts["fal"]
+        rep = ValidationReport(scheme, cert.status.value, cert.sound, mc, roa, fal,
+                               _failures(mc, roa, fal), {**times,
+                                                         "total_s": time.perf_counter() - t0},
+                               float(boundary_fraction), float(converge_tol),
+                               interrupted=interrupted)
+        if parts["diagnosis"] is not None:
+            rep = dataclasses.replace(rep, diagnosis=parts["diagnosis"],
+                                      diagnosis_note=diagnosis_note(cert))
+        return rep
+
+    try:
+        parts["mc"] = monte_carlo(
+            loop, net, trigger, P1, key=k_mc, samples=samples, steps=steps,
+            boundary_fraction=boundary_fraction, varthetas=varthetas, p_bar=p_bar, phi=phi,
+            u_max_assumed=u_max, converge_tol=converge_tol, chunk_size=chunk_size,
+            progress=progress, n_worst=n_worst, n_trajectories=n_trajectories)
+    except MonteCarloInterrupted as exc:
+        parts["mc"] = exc.report
+        times["monte_carlo_s"] = exc.report.seconds
+        raise ValidationInterrupted(report("monte_carlo")) from None
+    times["monte_carlo_s"] = parts["mc"].seconds
+    phase, t_phase = "empirical_roa", time.perf_counter()
+    try:
+        if grid:
+            parts["roa"] = empirical_roa(
+                loop, net, trigger, P1, grid=grid, steps=steps, varthetas=varthetas,
+                converge_tol=converge_tol, chunk_size=chunk_size, progress=progress)
+            times["empirical_roa_s"] = parts["roa"].seconds
+        phase, t_phase = "falsifier", time.perf_counter()
+        if falsify:
+            parts["fal"] = run_falsifier(
+                loop, net, trigger, P, P1, key=k_f, starts=falsify_starts,
+                iterations=falsify_iterations, learning_rate=learning_rate, p_bar=p_bar,
+                phi=phi, steps=min(int(falsify_steps), int(steps)), varthetas=varthetas,
+                progress=progress)
+            times["falsifier_s"] = time.perf_counter() - t_phase
+        phase, t_phase = "diagnosis", time.perf_counter()
+        if diagnose:
+            parts["diagnosis"] = diagnose_examples(report(), cert, loop, net, steps=int(steps))
+            times["diagnosis_s"] = time.perf_counter() - t_phase
+    except KeyboardInterrupt:
+        raise ValidationInterrupted(report(phase)) from None
+    return report()
+
+
+class ValidationInterrupted(KeyboardInterrupt):
+    """Ctrl-C in :func:`validate_certificate` after the first Monte-Carlo chunk: ``report``
+    is the :class:`ValidationReport` of what was complete (``interrupted`` names the phase
+    stopped; ``survived`` is False)."""
+
+    def __init__(self, report: ValidationReport):
+        mc = report.monte_carlo
+        super().__init__(f"validation interrupted during {report.interrupted} "
+                         f"({mc.samples_completed} of {mc.samples} samples simulated)")
+        self.report = report
+
+
+def _failures(mc: MonteCarloReport, roa: EmpiricalRoA | None,
+              fal: FalsifierReport | None) -> tuple:
+    """The failed checks of a validation, one line each."""
     failures = [f"{s.count} of {mc.runs} runs: {name}" for name, s in (
-        ("diverged", mc.diverged), ("x1_range", mc.x1_range),
-        ("preactivation", mc.preactivation), ("input_limit", mc.input_limit),
-        ("alpha_negative", mc.alpha_negative)) if s.checked and s.count]
+        ("diverged", mc.diverged), (f"not converged within {mc.steps} steps", mc.not_converged),
+        ("x1_range", mc.x1_range), ("preactivation", mc.preactivation),
+        ("input_limit", mc.input_limit), ("alpha_negative", mc.alpha_negative))
+        if s.checked and s.count]
     if roa is not None and roa.ellipse_not_converged:
         failures.append(f"{roa.ellipse_not_converged} of {roa.ellipse_points} grid points "
                         f"inside the ellipsoid did not converge")
@@ -164,18 +240,7 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
         failures += [f"falsifier: {name} violated by {fal.best_violation[name]:.3g}"
                      for name in fal.best_violation
                      if any(c.score == name for c in fal.counterexamples)]
-    t_fal = time.perf_counter()
-    report = ValidationReport(scheme, cert.status.value, cert.sound, mc, roa, fal,
-                              tuple(failures), {}, float(boundary_fraction), float(converge_tol))
-    if diagnose:
-        report = dataclasses.replace(
-            report, diagnosis=diagnose_examples(report, cert, loop, net, steps=int(steps)),
-            diagnosis_note=diagnosis_note(cert))
-    timings = {"monte_carlo_s": mc.seconds, "empirical_roa_s": 0.0 if roa is None else roa.seconds,
-               "falsifier_s": 0.0 if fal is None else t_fal - t_roa,
-               "diagnosis_s": time.perf_counter() - t_fal if diagnose else 0.0,
-               "total_s": time.perf_counter() - t0}
-    return dataclasses.replace(report, timings=timings)
+    return tuple(failures)
 
 
 def figure_data(report: ValidationReport, cert: Certificate, net) -> dict:
@@ -192,8 +257,8 @@ def figure_data(report: ValidationReport, cert: Certificate, net) -> dict:
     mc, roa, fal = report.monte_carlo, report.empirical_roa, report.falsifier
     n = net.n
     P1 = np.asarray(need(cert.variables, "P", "variables", report.scheme), np.float64)[:n, :n]
-    x0s = [w.x0 for s in (mc.diverged, mc.x1_range, mc.preactivation, mc.input_limit,
-                          mc.alpha_negative) for w in s.worst]
+    x0s = [w.x0 for s in (mc.diverged, mc.not_converged, mc.x1_range, mc.preactivation,
+                          mc.input_limit, mc.alpha_negative) for w in s.worst]
     x0s += [] if fal is None else [c.x0 for c in fal.counterexamples]
     ces = np.unique(np.asarray(x0s, np.float64).reshape(-1, n), axis=0)
     ratio = None if roa is None else roa.certified_to_empirical

@@ -50,8 +50,14 @@ def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
                  "--grid", "9", "--chunk-size", "100", "--json", str(out_path)])
     out = capsys.readouterr().out
     assert code == 0, out
+    first = out.splitlines()[0]  # the size of the run, before it starts
+    assert first.startswith("validate: 200 samples x 2 varthetas x 300 steps = 1.2e+05 "
+                            "trajectory-steps (+ 81 grid points: 4.86e+04), about "), first
+    assert first.endswith(" MiB per chunk of 100"), first
     report = json.loads(out_path.read_text())
     assert report["samples"] == 200 and report["diverged"] == 0
+    assert report["not_converged"] == 0 and report["interrupted"] is False
+    assert report["samples_completed"] == 200
     assert report["premise_violations"]["x1_range"]["count"] == 0
     assert out.splitlines()[-2] == "survived", out  # the verdict, then "wrote ..."
     assert "FAILED" not in out
@@ -126,3 +132,117 @@ def test_validate_refuses_a_certificate_that_fails_its_check(tmp_path, capsys, x
     assert code == 3 and "refused" in err and "--trust-certificate" in err
     assert len(err.strip().splitlines()) == 1
 
+
+
+@pytest.mark.parametrize("argv,flag", [
+    (("--samples", "10000000000"), "--samples"),  # 1e10 x 2000 steps > 1e13, before reading
+    (("--samples", "200", "--steps", "300", "--grid", "0", "--max-trajectory-steps", "1e5"),
+     "--samples"),
+    (("--samples", "200", "--steps", "300", "--max-trajectory-steps", "1e6"), "--grid"),
+    (("--grid", "100000"), "--grid"),
+    (("--samples", "1000000000", "--chunk-size", "1000000000", "--steps", "10"),
+     "--chunk-size"),
+    (("--samples", "10", "--steps", "100000000", "--grid", "0"), "--steps"),
+    (("--max-trajectory-steps", "0"), "--max-trajectory-steps"),
+])
+def test_validate_cli_refuses_oversize_runs(tmp_path, capsys, x64, argv, flag):
+    """A run above the limits is refused before any simulation: exit 2, one line naming the
+    flag to change, nothing written."""
+    out_path = tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)),
+                 "--trust-certificate", *argv, "--json", str(out_path)])
+    captured = capsys.readouterr()
+    assert code == EXIT_USAGE, captured
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and f"error: {flag}:" in lines[0], captured.err
+    assert "monte_carlo" not in captured.err and not out_path.exists()
+
+
+def test_validate_cli_help_states_the_limits(capsys):
+    with pytest.raises(SystemExit):
+        main(["validate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--max-trajectory-steps" in text and "1e+13" in text
+    assert "at most 2001" in text and "4096 MiB" in text
+
+
+def _mc_module():
+    import importlib
+
+    return importlib.import_module("jaxverify.validation.monte_carlo")
+
+
+def test_validate_cli_interrupted_writes_the_completed_chunks(tmp_path, capsys, x64,
+                                                              monkeypatch):
+    """Ctrl-C after the first Monte-Carlo chunk (a KeyboardInterrupt in the second): exit 130,
+    the JSON holds the first chunk's counts, marked interrupted; one line says so."""
+    mc_mod, calls = _mc_module(), []
+    summaries = mc_mod._summaries
+
+    def first_chunk_only(*args, **kwargs):
+        calls.append(len(args[3]))  # the chunk's initial states
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return summaries(*args, **kwargs)
+
+    monkeypatch.setattr(mc_mod, "_summaries", first_chunk_only)
+    out_path = tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)),
+                 "--trust-certificate", "--samples", "200", "--steps", "300", "--grid", "9",
+                 "--chunk-size", "100", "--json", str(out_path)])
+    captured = capsys.readouterr()
+    assert code == 130, captured
+    assert calls == [100, 100]
+    doc = json.loads(out_path.read_text())
+    assert doc["interrupted"] is True and doc["interrupted_phase"] == "monte_carlo"
+    assert doc["samples"] == 200 and doc["samples_completed"] == 100 and doc["runs"] == 200
+    assert doc["survived"] is False and doc["empirical_roa"] is None
+    assert doc["diverged"] == 0 and doc["not_converged"] == 0
+    assert doc["premise_violations"]["x1_range"]["count"] == 0
+    assert doc["certificate_check"] == {"trusted_without_check": True}
+    assert captured.err.strip().splitlines()[-1] == (
+        f"interrupted: kept the partial report (100 of 200 samples, interrupted during monte "
+        f"carlo) in {out_path}")
+    assert "survived" not in captured.out.splitlines()
+
+
+def test_validate_cli_interrupted_in_a_later_phase(tmp_path, capsys, x64, monkeypatch):
+    """Ctrl-C in the empirical RoA: the JSON has the whole Monte-Carlo; without --json the
+    line says nothing was kept."""
+    import importlib
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib.import_module("jaxverify.validation.report"), "empirical_roa",
+                        interrupt)
+    argv = ["validate", "--certificate", str(_stable_certificate(tmp_path)),
+            "--trust-certificate", "--samples", "200", "--steps", "300", "--grid", "9",
+            "--chunk-size", "100"]
+    out_path = tmp_path / "report.json"
+    assert main([*argv, "--json", str(out_path)]) == 130
+    doc = json.loads(out_path.read_text())
+    assert doc["interrupted"] is True and doc["interrupted_phase"] == "empirical_roa"
+    assert doc["samples_completed"] == 200 and doc["runs"] == 400 and doc["survived"] is False
+    capsys.readouterr()
+    assert main(argv) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "interrupted: validate stopped (200 of 200 samples, interrupted during empirical roa); "
+        "no --json, nothing kept")
+
+
+def test_validate_cli_short_steps_are_not_converged(tmp_path, capsys, x64):
+    """A stable loop with too few steps: not converged, not diverged, in the JSON, the summary
+    line and the verdict."""
+    out_path = tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)),
+                 "--trust-certificate", "--samples", "200", "--steps", "30", "--grid", "0",
+                 "--chunk-size", "100", "--json", str(out_path)])
+    out = capsys.readouterr().out
+    assert code == 1, out
+    doc = json.loads(out_path.read_text())
+    nc = doc["not_converged"]
+    assert nc > 0 and doc["diverged"] == 0
+    assert doc["not_converged_detail"]["count"] == nc
+    assert f"not converged {nc} (finite, above 0.001 after 30 steps), diverged 0" in out
+    assert f"FAILED: {nc} of 400 runs: not converged within 30 steps" in out.splitlines()

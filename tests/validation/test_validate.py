@@ -438,17 +438,19 @@ def _diagnosed_validation(cert, loop, net):
 
 
 def test_diagnosis_of_another_network_fails_at_86(theorem1, x64):
-    """The certificate applied to its network with the output layer negated: every run
-    diverges, and the proof trace of the worst ones names (86), as in test_diagnose."""
+    """The certificate applied to its network with the output layer negated: no run
+    converges (the saturated input keeps them bounded: not converged, not diverged), and the
+    proof trace of the worst ones names (86), as in test_diagnose."""
     cert, loop, net = theorem1
     other = network_from_weights([*net.weights[:-1], -net.weights[-1]], u_max=net.u_max)
     rep = _diagnosed_validation(cert, loop, other)
-    assert rep.monte_carlo.diverged.count == rep.monte_carlo.runs and not rep.survived
+    assert rep.monte_carlo.not_converged.count == rep.monte_carlo.runs and not rep.survived
+    assert rep.monte_carlo.diverged.count == 0
     diag = rep.diagnosis
     assert 0 < len(diag) <= 8 and rep.diagnosis_note == ""
     sources = [d.source for d in diag]
-    assert sources[0] == "diverged"
-    assert sources == sorted(sources, key=MC_KINDS.index)  # diverged first
+    assert sources[0] == "not_converged"
+    assert sources == sorted(sources, key=MC_KINDS.index)  # not converged first
     assert len({(tuple(d.x0), d.vartheta) for d in diag}) == len(diag)  # distinct runs
     hits = [d for d in diag if d.first_failure == "per_step_86"]
     assert hits
@@ -457,7 +459,7 @@ def test_diagnosis_of_another_network_fails_at_86(theorem1, x64):
     assert trace.first_failure == ("per_step_86", d.step, d.value) and d.value > 0
     doc = json.loads(json.dumps(rep.to_json_dict(), allow_nan=False))
     assert len(doc["diagnosis"]) == len(diag)
-    assert doc["diagnosis"][0]["source"] == "diverged"
+    assert doc["diagnosis"][0]["source"] == "not_converged"
     assert doc["diagnosis_summary"]["per_step_86"] == len(hits)
     assert sum(doc["diagnosis_summary"].values()) == len(diag)
     assert list(doc["diagnosis_summary"]) == sorted(
@@ -526,3 +528,206 @@ def test_diagnosis_of_a_certificate_without_theorem1_variables(setup):
     with pytest.raises(SettingError, match="limit"):
         diagnose_examples(rep, _certificate(ellipse(SMALL_X1)), loop,
                                    network_from_weights([K]), steps=10, limit=0)
+
+
+# ------------------------------------------------------------ chunked Monte-Carlo, interrupts
+
+
+CHUNK_STEPS = 20  # too few for the LQR loop to reach 1e-3: most runs are "not converged"
+
+
+def _mc_module():
+    """The module jaxverify.validation.monte_carlo (the package's attribute of that name is
+    the function)."""
+    import importlib
+
+    return importlib.import_module("jaxverify.validation.monte_carlo")
+
+
+def test_sample_ellipsoid_rows_are_the_rows_of_sample_ellipsoid(x64):
+    """Any split of 0..N into ranges gives the rows of sample_ellipsoid, across the blocks of
+    SAMPLE_BLOCK draws; the boundary rows are the last round(fraction * N) of the whole set."""
+    from jaxverify.validation.sampling import SAMPLE_BLOCK, sample_ellipsoid_rows
+
+    P1 = np.array([[4.0, 0.5], [0.5, 1.0]])
+    N = 2 * SAMPLE_BLOCK + 100
+    whole = sample_ellipsoid(jax.random.key(5), P1, N, boundary_fraction=0.3)
+    for step in (999, SAMPLE_BLOCK, 3000):
+        parts = [sample_ellipsoid_rows(jax.random.key(5), P1, s, min(s + step, N), N, 0.3)
+                 for s in range(0, N, step)]
+        np.testing.assert_array_equal(np.concatenate(parts), whole)
+    level = np.einsum("ki,ij,kj->k", whole, P1, whole)
+    n_b = round(0.3 * N)
+    np.testing.assert_allclose(level[N - n_b:], 1.0, rtol=0, atol=BOUNDARY_TOL)
+    assert np.all(level[:N - n_b] < 1 - 1e-9)
+
+
+def test_sample_rows_of_a_huge_set_need_memory_of_the_rows_only(x64):
+    """The last 1000 rows of 10^9 samples: NumPy's peak allocation is that of a few blocks,
+    not of 10^9 rows (16 GB)."""
+    import tracemalloc
+
+    from jaxverify.validation.sampling import sample_ellipsoid_rows
+
+    P1 = np.array([[4.0, 0.5], [0.5, 1.0]])
+    sample_ellipsoid_rows(jax.random.key(0), P1, 0, 10, 10)  # compile outside the measure
+    tracemalloc.start()
+    try:
+        x = sample_ellipsoid_rows(jax.random.key(0), P1, 10**9 - 1000, 10**9, 10**9, 0.2)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert x.shape == (1000, 2) and peak < 2_000_000, peak
+    np.testing.assert_allclose(np.einsum("ki,ij,kj->k", x, P1, x), 1.0, atol=BOUNDARY_TOL)
+
+
+def _chunked(setup, chunk_size, monkeypatch=None, sizes=None, **kw):
+    loop, K, ellipse = setup
+    if sizes is not None:  # record the rows of every call of the sampler
+        mc_mod = _mc_module()
+        rows = mc_mod.sample_ellipsoid_rows
+
+        def recording(key, P1, start, stop, *args):
+            sizes.append(stop - start)
+            return rows(key, P1, start, stop, *args)
+
+        monkeypatch.setattr(mc_mod, "sample_ellipsoid_rows", recording)
+    kw = {"samples": 1000, "keep_runs": True, **kw}
+    return monte_carlo(loop, network_from_weights([-K]), Periodic(1), ellipse(SMALL_X1),
+                       key=jax.random.key(7), steps=CHUNK_STEPS, varthetas=[1, 2], phi=PHI,
+                       chunk_size=chunk_size, **kw)
+
+
+def test_monte_carlo_samples_and_counts_do_not_depend_on_the_chunk_size(setup, monkeypatch):
+    """Chunks of 100, 250 and 1000 samples: the same states in the same order (those of
+    sample_ellipsoid, boundary ones pulled inside by an ulp where rounding left the ellipse),
+    the same counts and worst examples; the sampler is called once per
+    chunk with at most chunk_size states."""
+    reps = {}
+    for chunk in (100, 250, 1000):
+        sizes = []
+        reps[chunk] = _chunked(setup, chunk, monkeypatch, sizes)
+        assert sizes == [chunk] * (1000 // chunk), (chunk, sizes)
+        monkeypatch.undo()
+    ref = reps[1000]
+    P1 = setup[2](SMALL_X1)
+    drawn = sample_ellipsoid(jax.random.key(7), P1, 1000, 0.2)  # as simulated: pulled inside
+    np.testing.assert_array_equal(ref.x0s, _mc_module()._round_into(drawn, P1, np.float64))
+    assert ref.not_converged.count > 0 and ref.diverged.count == 0
+    for rep in (reps[100], reps[250]):
+        np.testing.assert_array_equal(rep.x0s, ref.x0s)
+        for name in ("diverged", "not_converged", "x1_range", "alpha_negative"):
+            a, b = getattr(rep, name), getattr(ref, name)
+            assert (a.count, a.states, a.per_vartheta) == (b.count, b.states, b.per_vartheta)
+            assert [(w.vartheta, w.value, w.step, tuple(w.x0)) for w in a.worst] == \
+                [(w.vartheta, w.value, w.step, tuple(w.x0)) for w in b.worst]
+        for k in ref.flags:
+            np.testing.assert_array_equal(rep.flags[k], ref.flags[k])
+        np.testing.assert_array_equal(rep.trajectories.x, ref.trajectories.x)
+        assert rep.converged_fraction == ref.converged_fraction
+        assert rep.transmissions_mean == ref.transmissions_mean
+
+
+def test_monte_carlo_of_many_samples_keeps_no_per_run_arrays(setup, monkeypatch):
+    """Above KEEP_RUNS_MAX samples (by default) the report keeps counts, not per-run arrays;
+    interrupted after its first chunk, a run of 10^9 samples has drawn that chunk only."""
+    mc_mod = _mc_module()
+    sizes, summaries = [], mc_mod._summaries
+
+    def first_chunk_only(*args, **kwargs):
+        if len(sizes) > 1:
+            raise KeyboardInterrupt
+        return summaries(*args, **kwargs)
+
+    monkeypatch.setattr(mc_mod, "_summaries", first_chunk_only)
+    with pytest.raises(mc_mod.MonteCarloInterrupted) as info:
+        _chunked(setup, 100, monkeypatch, sizes, samples=10**9, keep_runs=None)
+    rep = info.value.report
+    assert sizes == [100, 100]  # the second chunk was drawn, then interrupted
+    assert rep.interrupted and rep.samples == 10**9 and rep.samples_completed == 100
+    assert rep.runs == 200 and rep.x0s is None and rep.flags is None and rep.summary is None
+    assert rep.trajectories is None and rep.not_converged.count > 150
+    assert rep.diverged.count == 0
+    assert all(w.step is None for w in rep.not_converged.worst)
+
+
+def test_monte_carlo_interrupted_counts_the_completed_chunks(setup, monkeypatch):
+    """A Ctrl-C in the third chunk: the report counts exactly the first two chunks' runs."""
+    mc_mod = _mc_module()
+    full = _chunked(setup, 100, samples=400)
+    calls, summaries = [], mc_mod._summaries
+
+    def interrupt_third(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return summaries(*args, **kwargs)
+
+    monkeypatch.setattr(mc_mod, "_summaries", interrupt_third)
+    with pytest.raises(mc_mod.MonteCarloInterrupted) as info:
+        _chunked(setup, 100, samples=400)
+    rep = info.value.report
+    assert rep.samples_completed == 200 and rep.runs == 400 and rep.interrupted
+    np.testing.assert_array_equal(rep.x0s, full.x0s[:200])
+    for name in ("not_converged", "x1_range", "alpha_negative"):
+        assert getattr(rep, name).count == int(full.flags[name][:, :200].sum())
+    assert isinstance(info.value, KeyboardInterrupt)  # callers catching Ctrl-C still do
+
+
+def test_monte_carlo_interrupted_in_its_first_chunk_keeps_nothing(setup, monkeypatch):
+    mc_mod = _mc_module()
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mc_mod, "_summaries", interrupt)
+    with pytest.raises(KeyboardInterrupt) as info:
+        _chunked(setup, 100, samples=400)
+    assert type(info.value) is KeyboardInterrupt
+
+
+def test_short_steps_are_not_converged_not_diverged(setup):
+    """The stable loop with too few steps: most runs are not converged, none diverged, and
+    the failure says so; the flipped controller diverges (beyond DIVERGE_BOUND)."""
+    loop, K, ellipse = setup
+    rep = validate_certificate(_certificate(ellipse(SMALL_X1)), loop,
+                               network_from_weights([-K]), key=jax.random.key(0), samples=100,
+                               steps=CHUNK_STEPS, grid=0, falsify=False)
+    mc = rep.monte_carlo
+    nc = mc.not_converged.count
+    assert nc > 150 and mc.runs == 200 and mc.diverged.count == 0 and not rep.survived
+    assert mc.converged_fraction == (200 - nc) / 200
+    assert rep.failures == (f"{nc} of 200 runs: not converged within {CHUNK_STEPS} steps",)
+    doc = rep.to_json_dict()
+    assert doc["not_converged"] == nc and doc["diverged"] == 0 and doc["interrupted"] is False
+    assert doc["not_converged_detail"]["bound"] == CONVERGE_TOL
+    w = mc.not_converged.worst[0]
+    assert w.value == pytest.approx(np.linalg.norm(np.asarray(
+        rollout(loop, network_from_weights([-K]), dataclasses.replace(
+            DynamicEventTrigger(1, **ETC), vartheta=w.vartheta), w.x0, CHUNK_STEPS).x[-1])))
+
+    flipped = validate_certificate(_certificate(ellipse(SMALL_X1)), loop,
+                                   network_from_weights([K]), key=jax.random.key(0),
+                                   samples=100, steps=STEPS, grid=0, falsify=False)
+    fm = flipped.monte_carlo
+    assert fm.diverged.count == fm.runs and fm.not_converged.count == 0
+    assert flipped.failures[0] == f"{fm.runs} of {fm.runs} runs: diverged"
+    worst = fm.diverged.worst[0]
+    x = np.asarray(rollout(loop, network_from_weights([K]), DynamicEventTrigger(
+        worst.vartheta, **ETC), worst.x0, STEPS).x)
+    bad = ~np.all(np.isfinite(x), axis=1) | ~(np.max(np.abs(x), axis=1) <= fm.diverge_bound)
+    assert worst.step == int(np.flatnonzero(bad)[0])
+
+
+def test_empirical_roa_does_not_depend_on_the_chunk_size(setup):
+    loop, K, ellipse = setup
+    P1 = ellipse(SMALL_X1)
+    kw = {"grid": 9, "steps": CHUNK_STEPS * 10, "varthetas": [1, 2]}
+    whole = empirical_roa(loop, network_from_weights([-K]), Periodic(1), P1, **kw)
+    parts = empirical_roa(loop, network_from_weights([-K]), Periodic(1), P1, chunk_size=10,
+                          **kw)
+    np.testing.assert_array_equal(parts.mask, whole.mask)
+    assert 0 < whole.fraction < 1  # 200 steps: the outer points have not converged yet
+    assert (parts.ellipse_points, parts.ellipse_not_converged) == \
+        (whole.ellipse_points, whole.ellipse_not_converged)
+    with pytest.raises(SettingError, match="grid points"):
+        empirical_roa(loop, network_from_weights([-K]), Periodic(1), P1, grid=2002, steps=5)
