@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import warnings
+import zipfile
 from pathlib import Path
 from typing import Sequence
 
@@ -196,7 +198,16 @@ def network_to_flax(net: Network) -> tuple[MLP, dict]:
 
 def _read_csv(path: Path) -> np.ndarray:
     try:
-        arr = np.loadtxt(path, delimiter=",", ndmin=2, dtype=np.float64)
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+        raise WeightsError(f"cannot read {path}: {reason}") from None
+    if not text.strip():
+        raise WeightsError(f"{path} is empty: expected a matrix of comma-separated numbers")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            arr = np.loadtxt(text.splitlines(), delimiter=",", ndmin=2, dtype=np.float64)
     except ValueError as exc:
         raise WeightsError(f"cannot parse {path} as comma-separated numbers: {exc}") from None
     if not np.all(np.isfinite(arr)):
@@ -241,9 +252,19 @@ def load_weights(path, activation: str = "tanh", u_max: float | None = None) -> 
         arrays = {name: _read_csv(p) for name, p in files.items() if re.match(r"^[Wb]\d+$", name)}
     else:
         try:
+            with open(path, "rb"):
+                pass
+        except OSError as exc:
+            raise WeightsError(f"cannot read {path}: {exc.strerror or exc}") from None
+        if not zipfile.is_zipfile(path):
+            raise WeightsError(
+                f"expected a directory of W1.csv, W2.csv, ... or a .npz archive, got {path}, "
+                f"which is not a valid .npz archive (not a zip file)"
+            )
+        try:
             with np.load(path) as data:
                 arrays = {k: np.asarray(data[k], dtype=np.float64) for k in data.files}
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, TypeError, zipfile.BadZipFile) as exc:
             raise WeightsError(f"cannot read {path} as .npz: {exc}") from None
     return _assemble(arrays, path, activation, u_max)
 

@@ -20,6 +20,14 @@ EXIT_INTERRUPTED = 130
 """Ctrl-C: what was complete is kept."""
 WEIGHTS_HELP = ("directory of W1.csv.. or .npz (default: shared/data/pendulum_tanh_32x32 or "
                 "$JAXVERIFY_WEIGHTS)")
+MAX_STEPS = 10_000_000
+"""The largest ``simulate --steps``."""
+MAX_TRAJECTORY_BYTES = 2 * 2**30
+"""The largest trajectory ``simulate`` keeps in memory (every step of every run), in bytes."""
+MAX_INTERVAL = 1000
+"""The largest sampling interval or horizon: ``--vartheta``, ``--vartheta-min/max``,
+``--s-max`` (the LMIs and predictions grow with it)."""
+UMAX_HELP = "input saturation |u| <= umax: a finite number > 0, or 0 for none"
 
 
 def exit_codes_epilog(negative: str) -> str:
@@ -34,6 +42,88 @@ class CLIError(Exception):
 
     def __init__(self, flag: str, message: str):
         super().__init__(f"{flag}: {message}")
+
+
+def _num(x) -> str:
+    """``1000`` for integral values (not ``1e+03``), else ``%g``."""
+    x = float(x)
+    return str(int(x)) if np.isfinite(x) and x.is_integer() and abs(x) < 1e16 else f"{x:g}"
+
+
+def check_number(flag: str, value, *, lo: float | None = None, hi: float | None = None,
+                 lo_open: bool = False, hi_open: bool = False, integer: bool = False,
+                 note: str = ""):
+    """``value`` if it is finite (an integer with ``integer``) and within ``lo``, ``hi`` (open
+    ends with ``lo_open``, ``hi_open``); else :class:`CLIError` naming ``flag``, e.g.
+    ``--converge-tol: expected a finite number > 0, got -1``. ``note`` follows the expectation
+    (e.g. the reason for a limit)."""
+    kind = "an integer" if integer else "a finite number"
+    if lo is not None and hi is not None:
+        what = f"{kind} in {'(' if lo_open else '['}{_num(lo)}, {_num(hi)}{')' if hi_open else ']'}"
+    elif lo is not None:
+        what = f"{kind} {'>' if lo_open else '>='} {_num(lo)}"
+    elif hi is not None:
+        what = f"{kind} {'<' if hi_open else '<='} {_num(hi)}"
+    else:
+        what = kind
+    try:
+        v = float(value)
+    except OverflowError:  # a Python int beyond float range
+        v = float("inf")
+    ok = (np.isfinite(v) and (not integer or v == int(v))
+          and (lo is None or (v > lo if lo_open else v >= lo))
+          and (hi is None or (v < hi if hi_open else v <= hi)))
+    if not ok:
+        got = _num(v) if np.isfinite(v) else ("a number beyond float range"
+                                               if isinstance(value, int) else f"{v:g}")
+        raise CLIError(flag, f"expected {what}{note}, got {got}")
+    return value
+
+
+def parse_umax(value: float, flag: str = "--umax") -> float | None:
+    """The saturation of ``--umax``: a finite number > 0, or 0 for none (None); NaN, inf and
+    negative values are refused."""
+    if not (np.isfinite(value) and value >= 0):
+        raise CLIError(flag, f"expected a finite number > 0 (the saturation |u| <= umax), or 0 "
+                             f"for none, got {value:g}")
+    return float(value) if value > 0 else None
+
+
+def check_g(mu: float, g: float, flag: str = "--g",
+            where: str = "Remark 1, the --etc settings") -> None:
+    """``g > 0`` with ``1 - mu - 1/g >= 0`` (Remark 1; README: refused with exit 2). The library
+    admits ``g = 0`` (no ``beta`` term in (asl)); on the command line it is a typo. A ``mu``
+    outside ``[0, 1)`` is left to the trigger's own check (``--etc settings``)."""
+    if not (np.isfinite(mu) and 0 <= mu < 1):
+        return
+    g_min = 1.0 / (1.0 - mu)
+    if not (np.isfinite(g) and g > 0 and 1.0 - mu - 1.0 / g >= 0):
+        raise CLIError(flag, f"expected g > 0 with 1 - mu - 1/g >= 0 ({where}), i.e. "
+                             f"g >= 1/(1 - mu) = {g_min:g} for mu = {mu:g}; got {g:g}")
+
+
+def check_network(net, loop, *, flag: str = "--weights", hidden_layer: bool = False,
+                  bias_free: bool = False) -> None:
+    """The network fits the loop: ``loop.n`` inputs (the pendulum's state) and
+    ``loop.plant.m`` outputs; with ``hidden_layer`` at least one hidden layer, with
+    ``bias_free`` no biases (what the certificates need). Raises :class:`CLIError` naming
+    ``flag``."""
+    W1, W_last = net.weights[0], net.weights[-1]
+    if net.n != loop.n:
+        raise CLIError(flag, f"expected a network with {loop.n} inputs (the pendulum's state), "
+                             f"got W1 of shape {tuple(W1.shape)}")
+    if net.m != loop.plant.m:
+        raise CLIError(flag, f"expected a network with {loop.plant.m} output (the pendulum's "
+                             f"input u), got W{len(net.weights)} of shape "
+                             f"{tuple(W_last.shape)}")
+    if hidden_layer and not net.widths:
+        raise CLIError(flag, f"expected at least one hidden layer (W1, W2, ...: the sector "
+                             f"argument of Lemma 1 needs one), got the single layer W1 of "
+                             f"shape {tuple(W1.shape)}")
+    if bias_free and net.has_bias:
+        which = [f"b{i + 1}" for i, b in enumerate(net.biases) if np.any(np.asarray(b) != 0)]
+        raise CLIError(flag, f"expected a bias-free network (Section 3.2: the equilibrium is "
+                             f"x* = 0), got non-zero {', '.join(which)}")
 
 
 def parse_floats(text: str, flag: str) -> list[float]:
@@ -55,10 +145,13 @@ def parse_states(text: str, n: int, flag: str) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64)
 
 
-def parse_varthetas(text: str, flag: str = "--vartheta") -> list[int]:
+def parse_varthetas(text: str, flag: str = "--vartheta",
+                    limit: int = MAX_INTERVAL) -> list[int]:
+    """``"1,2,3,4"`` -> ``[1, 2, 3, 4]``: integers in ``[1, limit]``."""
     values = parse_floats(text, flag)
-    if any(v < 1 or v != int(v) for v in values):
-        raise CLIError(flag, f"expected integers >= 1 (e.g. 4 or 1,2,3,4), got {text!r}")
+    if any(v < 1 or v > limit or v != int(v) for v in values):
+        raise CLIError(flag, f"expected integers in [1, {limit}] (e.g. 4 or 1,2,3,4), got "
+                             f"{text!r}")
     return [int(v) for v in values]
 
 
@@ -79,6 +172,9 @@ def parse_spd(text: str, n: int, flag: str) -> np.ndarray:
 def load_network(weights: str | None, u_max: float | None):
     from jaxverify.network import WEIGHTS_ENV, find_pendulum_weights, load_weights
 
+    if weights is not None and not str(weights).strip():
+        raise CLIError("--weights", "expected a directory of W1.csv, W2.csv, ... or a .npz "
+                                    "file, got an empty path")
     path = Path(weights) if weights else find_pendulum_weights()
     if path is None:
         raise CLIError(

@@ -19,11 +19,17 @@ import numpy as np
 from jaxverify.cli._common import (
     EXIT_NEGATIVE,
     EXIT_USAGE,
+    MAX_INTERVAL,
+    UMAX_HELP,
     WEIGHTS_HELP,
     CLIError,
+    check_g,
+    check_network,
+    check_number,
     exit_codes_epilog,
     load_network,
     parse_floats,
+    parse_umax,
 )
 from jaxverify.cli._output import (
     PLOT_SUFFIXES,
@@ -36,6 +42,9 @@ from jaxverify.errors import JaxVerifyError
 
 GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2",
               "s_max", "xi_ratio")
+INTERVAL_NAMES = ("vartheta_min", "vartheta_max", "s_max")
+"""Settings bounded by :data:`~jaxverify.cli._common.MAX_INTERVAL` (one LMI or prediction per
+step: the problem grows with them)."""
 
 
 def add_parser(sub) -> None:
@@ -56,15 +65,19 @@ def add_parser(sub) -> None:
     p.add_argument("--delta-sigma", type=float, default=None,
                    help="upper sector bound (sound: >= the activation's, default computed; "
                         "paper: used as given, default 1)")
-    p.add_argument("--vartheta-min", type=int, default=1, help="smallest sampling interval (etc)")
-    p.add_argument("--vartheta-max", type=int, default=5, help="largest sampling interval (etc)")
+    p.add_argument("--vartheta-min", type=int, default=1,
+                   help=f"smallest sampling interval (etc), 1 to {MAX_INTERVAL}")
+    p.add_argument("--vartheta-max", type=int, default=5,
+                   help=f"largest sampling interval (etc), --vartheta-min to {MAX_INTERVAL}")
     p.add_argument("--eps1", type=float, default=None,
                    help="epsilon_1 (default 0.003 for etc, 0.8 for stc)")
     p.add_argument("--eps2", type=float, default=None,
                    help="epsilon_2 (default 0.002 for etc, 0.6 for stc)")
-    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3) (etc)")
-    p.add_argument("--g", type=float, default=500.0, help="g of (asl) (etc)")
-    p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (stc)")
+    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3) (etc), in [0, 1)")
+    p.add_argument("--g", type=float, default=500.0,
+                   help="g of (asl) (etc): g > 0 with 1 - mu - 1/g >= 0 (Theorem 1)")
+    p.add_argument("--s-max", type=int, default=10,
+                   help=f"s_bar of the self trigger (stc), 1 to {MAX_INTERVAL}")
     p.add_argument("--xi-ratio", type=float, default=None,
                    help="etc, stc: impose Xi1 >= C Xi2 (without it the trace objective makes "
                         "the trigger fire at every check)")
@@ -74,8 +87,7 @@ def add_parser(sub) -> None:
                    help="stack the pointwise sector IQC on the off-by-one IQC of the plant")
     p.add_argument("--weights", default=None,
                    help=WEIGHTS_HELP)
-    p.add_argument("--umax", type=float, default=0.7,
-                   help="input saturation |u| <= umax (0 or negative: none)")
+    p.add_argument("--umax", type=float, default=0.7, help=UMAX_HELP)
     p.add_argument("--saturation", choices=("model", "ignore"), default="model",
                    help="sound profile: model the saturation as one more sector-bounded layer, or "
                         "ignore it (recorded as unsound)")
@@ -88,15 +100,16 @@ def add_parser(sub) -> None:
                    help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
                         "chordal_decomposition_enable=false")
     p.add_argument("--eps-margin", type=float, default=None,
-                   help="margin imposed on strict LMIs in the solve (default 1e-5); the float64 "
-                        "check still only needs 1e-9")
+                   help="margin imposed on strict LMIs in the solve (default 1e-5, at least "
+                        "1e-9); the float64 check still only needs 1e-9")
     p.add_argument("--nonstrict-margin", type=float, default=None,
-                   help="margin imposed on nonstrict LMIs in the solve (default 1e-6)")
+                   help="margin imposed on nonstrict LMIs in the solve (default 1e-6, >= 0)")
     p.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2,..",
                    help=f"sweep a setting (repeatable; the product is run): {', '.join(GRID_NAMES)}")
     p.add_argument("--search-delta-rho", default=None, metavar="LO,HI",
                    help="search delta_rho in [LO, HI] for the largest certified ellipsoid")
-    p.add_argument("--search-tol", type=float, default=0.01, help="bracket width of the search")
+    p.add_argument("--search-tol", type=float, default=0.01,
+                   help="bracket width of the search (a finite number > 0)")
     p.add_argument("--json", default=None,
                    help="single run: the certificate as JSON (replaced atomically); --grid / "
                         "--search: JSON lines, one per finished point, appended as each "
@@ -116,12 +129,98 @@ def _parse_grid(items: list[str]) -> list[tuple[str, list[float]]]:
                                      f"got {item!r}")
         if any(name == n for n, _ in out):
             raise CLIError("--grid", f"expected each name once, got {name!r} twice")
-        out.append((name, parse_floats(values, "--grid")))
+        numbers = parse_floats(values, "--grid")
+        if name in INTERVAL_NAMES and max(numbers) > MAX_INTERVAL:
+            raise CLIError("--grid", f"expected {name} values <= {MAX_INTERVAL}, got "
+                                     f"{max(numbers):g} in {item!r}")
+        out.append((name, numbers))
     return out
 
 
-def _parse_solver_opts(items: list[str]) -> dict:
-    """``["tol_feas=1e-8", "presolve_enable=false"]`` -> ``{"tol_feas": 1e-8, ...}``."""
+def _check_settings(args) -> None:
+    """The numeric flags, each named in its error (the library's own checks name the setting
+    only): finite, in range, the interval settings at most :data:`MAX_INTERVAL`."""
+    check_number("--s-max", args.s_max, lo=1, hi=MAX_INTERVAL, integer=True)
+    check_number("--vartheta-min", args.vartheta_min, lo=1, hi=MAX_INTERVAL, integer=True)
+    check_number("--vartheta-max", args.vartheta_max, lo=1, hi=MAX_INTERVAL, integer=True)
+    check_number("--delta-rho", args.delta_rho, lo=0, lo_open=True)
+    for flag, value in (("--delta-sigma", args.delta_sigma), ("--xi-ratio", args.xi_ratio)):
+        if value is not None:
+            check_number(flag, value, lo=0, lo_open=True)
+    for flag, value in (("--eps1", args.eps1), ("--eps2", args.eps2)):
+        if value is not None:
+            check_number(flag, value, lo=0, hi=1)
+    if args.scheme == "etc":
+        check_number("--mu", args.mu, lo=0, hi=1, hi_open=True)
+        check_g(args.mu, args.g, where="Remark 1, Theorem 1")
+    if args.eps_margin is not None:
+        from jaxverify.sdp import SolverOptions
+
+        check_number("--eps-margin", args.eps_margin, lo=SolverOptions.check_margin,
+                     note=" (the margin the float64 check needs)")
+    if args.nonstrict_margin is not None:
+        check_number("--nonstrict-margin", args.nonstrict_margin, lo=0)
+
+
+def _check_solvers(options) -> None:
+    """``--solver`` and ``--fallback`` name available solvers (cvxpy is imported only for a
+    name that is not built in)."""
+    from jaxverify.sdp.solve import BUILTIN_SOLVERS, available_solvers
+
+    for flag, name in (("--solver", options.solver), ("--fallback", options.fallback)):
+        if name is None or name in BUILTIN_SOLVERS:
+            continue
+        names = available_solvers()
+        if name not in names:
+            extra = " or none" if flag == "--fallback" else ""
+            raise CLIError(flag, f"expected a solver in {', '.join(names)}{extra}, got {name!r}")
+
+
+def _check_ipm_opts(opts: dict) -> None:
+    """``--solver-opt`` of the built-in IPM: known keys; tolerances finite >= 0, ``max_iter``
+    an integer >= 1."""
+    import dataclasses
+
+    from jaxverify.sdp.ipm import IPMOptions
+
+    fields = {f.name: f for f in dataclasses.fields(IPMOptions)}
+    for key, value in opts.items():
+        if key not in fields:
+            raise CLIError("--solver-opt", f"expected an IPM option in {', '.join(fields)}, "
+                                           f"got {key!r}")
+        integer = key == "max_iter"
+        number = not isinstance(value, bool) and isinstance(value, int if integer else (int, float))
+        if not (number and np.isfinite(value) and value >= (1 if integer else 0)):
+            what = "an integer >= 1" if integer else "a finite number >= 0"
+            raise CLIError("--solver-opt", f"expected {key} {what}, got {key}={value!r}")
+
+
+def _check_clarabel_opts(opts: dict) -> None:
+    """``--solver-opt`` of Clarabel: set on a ``clarabel.DefaultSettings`` as cvxpy does, so that
+    an unknown key or a value of the wrong type is refused before the build (cvxpy would raise
+    a TypeError at the solve)."""
+    try:
+        import clarabel
+    except ImportError:  # not installed: --solver CLARABEL is refused by _check_solvers
+        return
+    settings = clarabel.DefaultSettings()
+    for key, value in opts.items():
+        if key in ("use_quad_obj", "accept_unknown"):  # cvxpy's own keys
+            continue
+        try:
+            setattr(settings, key, value)
+        except AttributeError:
+            raise CLIError("--solver-opt", f"expected a Clarabel setting (e.g. tol_feas, "
+                                           f"max_iter, chordal_decomposition_enable), got "
+                                           f"{key!r}") from None
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise CLIError("--solver-opt", f"expected a valid value of the Clarabel setting "
+                                           f"{key}, got {key}={value!r} ({exc})") from None
+
+
+def _parse_solver_opts(items: list[str], solver: str = "IPM") -> dict:
+    """``["tol_feas=1e-8", "presolve_enable=false"]`` -> ``{"tol_feas": 1e-8, ...}``; for the
+    built-in IPM the keys and values are checked."""
     out = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -136,6 +235,10 @@ def _parse_solver_opts(items: list[str]) -> dict:
             except ValueError:
                 value = text.strip()
         out[key.strip()] = value
+    if solver.upper() == "IPM":
+        _check_ipm_opts(out)
+    elif solver.upper() == "CLARABEL":
+        _check_clarabel_opts(out)
     return out
 
 
@@ -169,8 +272,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     from jaxverify.sdp.solve import CLARABEL_TOLERANCES
     from jaxverify.systems import pendulum
 
-    if args.s_max < 1:
-        raise CLIError("--s-max", f"expected an integer >= 1, got {args.s_max}")
+    _check_settings(args)
     grid = _parse_grid(args.grid)
     search = parse_floats(args.search_delta_rho, "--search-delta-rho") \
         if args.search_delta_rho else None
@@ -180,6 +282,8 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     if search is not None and grid:
         raise CLIError("--search-delta-rho", "expected either --grid or --search-delta-rho, "
                                              "not both")
+    if search is not None:
+        check_number("--search-tol", args.search_tol, lo=0, lo_open=True)
     fn = CERTIFY[args.scheme]
     accepted = set(inspect.signature(fn).parameters)
     for name, _ in grid:
@@ -188,6 +292,10 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     if args.xi_ratio is not None and "xi_ratio" not in accepted:
         raise CLIError("--xi-ratio", f"only for --scheme etc and stc (Theorems 1, 2), got "
                                      f"--scheme {args.scheme}")
+    if "vartheta_min" in accepted and args.vartheta_min > args.vartheta_max and not any(
+            name in ("vartheta_min", "vartheta_max") for name, _ in grid):
+        raise CLIError("--vartheta-max", f"expected --vartheta-max >= --vartheta-min = "
+                                         f"{args.vartheta_min}, got {args.vartheta_max}")
     eps1 = args.eps1 if args.eps1 is not None else DEFAULT_EPS[args.scheme][0]
     eps2 = args.eps2 if args.eps2 is not None else DEFAULT_EPS[args.scheme][1]
     fallback = None if args.fallback.lower() == "none" else args.fallback
@@ -195,14 +303,15 @@ def _run(args, sink: JsonLinesSink | None) -> int:
                if v is not None}
     clarabel = dict(CLARABEL_TOLERANCES)
     solver_kwargs = clarabel if args.solver.upper() == "CLARABEL" else {}
-    solver_kwargs.update(_parse_solver_opts(args.solver_opt))
+    solver_kwargs.update(_parse_solver_opts(args.solver_opt, args.solver))
     fallback_kwargs = clarabel if fallback is not None and fallback.upper() == "CLARABEL" else {}
     try:
         options = SolverOptions(solver=args.solver, fallback=fallback, solver_kwargs=solver_kwargs,
                                 fallback_kwargs=fallback_kwargs, **margins)
     except JaxVerifyError as exc:
         raise CLIError("--solver", str(exc)) from None
-    u_max = args.umax if args.umax > 0 else None
+    _check_solvers(options)
+    u_max = parse_umax(args.umax)
     base = {"delta_rho": args.delta_rho, "delta_sigma": args.delta_sigma,
             "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
             "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
@@ -211,6 +320,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     with jax.enable_x64(True):
         net, weights_path = load_network(args.weights, u_max)
         loop = pendulum(profile=args.profile, with_sector=args.with_sector)
+        check_network(net, loop, hidden_layer=True, bias_free=True)
         base["weights_path"] = weights_path
 
         def certify(overrides):

@@ -6,15 +6,23 @@ from __future__ import annotations
 import numpy as np
 
 from jaxverify.cli._common import (
+    MAX_INTERVAL,
+    MAX_STEPS,
+    MAX_TRAJECTORY_BYTES,
+    TRUST_HELP,
+    UMAX_HELP,
     WEIGHTS_HELP,
     CLIError,
+    check_g,
+    check_network,
+    check_number,
+    check_record,
     exit_codes_epilog,
     load_network,
     parse_spd,
     parse_states,
+    parse_umax,
     parse_varthetas,
-    TRUST_HELP,
-    check_record,
     read_certificate,
 )
 from jaxverify.cli._output import (
@@ -36,19 +44,24 @@ def add_parser(sub) -> None:
     p.add_argument("--scheme", choices=("periodic", "etc", "stc"), default="etc",
                    help="periodic sampling, dynamic event trigger (ets1), or self trigger (sts1)")
     p.add_argument("--x0", default="0.19,3.5", help="initial state(s): 'x1,x2' or 'a,b;c,d'")
-    p.add_argument("--steps", type=int, default=800, help="number of time steps")
+    p.add_argument("--steps", type=int, default=800,
+                   help=f"number of time steps, 1 to {MAX_STEPS}; every step of every run is "
+                        f"kept, and a simulation whose trajectories (all runs together) would "
+                        f"take more than {MAX_TRAJECTORY_BYTES / 2**30:g} GiB is refused")
     p.add_argument("--vartheta", default="4",
-                   help="sampling interval(s) for periodic/etc; a list runs them batched")
+                   help=f"sampling interval(s) for periodic/etc, integers in [1, {MAX_INTERVAL}]; "
+                        f"a list runs them batched")
     p.add_argument("--eps1", type=float, default=0.003, help="epsilon_1 of (as2) or (st2)")
     p.add_argument("--eps2", type=float, default=0.002, help="epsilon_2 of (as2) or (st2)")
     p.add_argument("--mu", type=float, default=0.05, help="mu of (as3)")
-    p.add_argument("--g", type=float, default=500.0, help="g of (asl)")
+    p.add_argument("--g", type=float, default=500.0,
+                   help="g of (asl): g > 0 with 1 - mu - 1/g >= 0 (Remark 1)")
     p.add_argument("--alpha0", type=float, default=0.0, help="alpha(0) >= 0 of (as3)")
     p.add_argument("--xi1", default="1,0;0,1", help="Xi_1 as 'a,b;c,d' (symmetric, positive definite)")
     p.add_argument("--xi2", default="1,0;0,1", help="Xi_2 as 'a,b;c,d' (symmetric, positive definite)")
-    p.add_argument("--s-max", type=int, default=10, help="s_bar of the self trigger (s1)")
-    p.add_argument("--umax", type=float, default=0.7,
-                   help="input saturation |u| <= umax (0 or negative: none)")
+    p.add_argument("--s-max", type=int, default=10,
+                   help=f"s_bar of the self trigger (s1), 1 to {MAX_INTERVAL}")
+    p.add_argument("--umax", type=float, default=0.7, help=UMAX_HELP)
     p.add_argument("--alpha-update", choices=("reset", "paper"), default="reset",
                    help="beta used in (as3) at a transmission: after the error reset (sound) or "
                         "before it (the paper's code)")
@@ -57,7 +70,7 @@ def add_parser(sub) -> None:
     p.add_argument("--weights", default=None,
                    help=WEIGHTS_HELP)
     p.add_argument("--converge-tol", type=float, default=1e-3,
-                   help="a run has converged if ||x(steps)|| <= this")
+                   help="a run has converged if ||x(steps)|| <= this (a finite number > 0)")
     p.add_argument("--certificate", default=None, metavar="CERT.json",
                    help="take the scheme, Xi1, Xi2, eps1, eps2, mu, g, s_max, umax and the IQC "
                         "filter from a `jaxverify certify` certificate (overrides those flags)")
@@ -121,19 +134,22 @@ def _run(args) -> int:
 
     if args.certificate:
         apply_certificate(args)
-    if args.steps < 1:
-        raise CLIError("--steps", f"expected an integer >= 1, got {args.steps}")
-    if args.s_max < 1:
-        raise CLIError("--s-max", f"expected an integer >= 1, got {args.s_max}")
+    check_number("--steps", args.steps, lo=1, hi=MAX_STEPS, integer=True)
+    check_number("--s-max", args.s_max, lo=1, hi=MAX_INTERVAL, integer=True)
+    if args.scheme == "etc":
+        check_g(args.mu, args.g)
+    check_number("--converge-tol", args.converge_tol, lo=0, lo_open=True)
     varthetas = parse_varthetas(args.vartheta) if args.scheme != "stc" else []
-    u_max = args.umax if args.umax > 0 else None
+    u_max = parse_umax(args.umax)
     with jax.enable_x64(True):
+        loop = systems.pendulum(profile=args.profile)
         net, weights_path = load_network(args.weights, u_max)
+        check_network(net, loop)
         n = net.n
         x0s = parse_states(args.x0, n, "--x0")
         xi1 = parse_spd(args.xi1, n, "--xi1")
         xi2 = parse_spd(args.xi2, n, "--xi2")
-        loop = systems.pendulum(profile=args.profile)
+        _check_trajectory_size(loop, len(varthetas) or 1, len(x0s), args.steps)
         try:
             if args.scheme == "periodic":
                 trigger = triggers.Periodic(vartheta=jnp.asarray(varthetas[0]))
@@ -173,6 +189,27 @@ def _run(args) -> int:
     return 0
 
 
+def trajectory_bytes(loop, runs: int, steps: int) -> int:
+    """Memory of the full trajectories of ``runs`` rollouts of ``steps`` steps in float64:
+    per step ``eta`` (z), ``u`` and ``u_raw`` (m each), ``alpha`` (1) and ``omega`` (w), and
+    the ``transmitted`` flag (1 byte)."""
+    floats = loop.z + 2 * loop.plant.m + 1 + loop.plant.w
+    return runs * ((steps + 1) * floats * 8 + steps)
+
+
+def _check_trajectory_size(loop, n_varthetas: int, n_states: int, steps: int) -> None:
+    """Refuses (``--steps``) a simulation whose kept trajectories exceed
+    :data:`MAX_TRAJECTORY_BYTES`."""
+    runs = n_varthetas * n_states
+    size = trajectory_bytes(loop, runs, steps)
+    if size > MAX_TRAJECTORY_BYTES:
+        raise CLIError("--steps", f"expected a simulation whose trajectories fit in "
+                                  f"{MAX_TRAJECTORY_BYTES / 2**30:g} GiB (every step is kept), "
+                                  f"got {runs} runs ({n_varthetas} varthetas x {n_states} "
+                                  f"states) x {steps} steps = {size / 2**30:.3g} GiB; use fewer "
+                                  f"steps, states or varthetas")
+
+
 def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict]:
     eta = np.asarray(traj.eta)
     sent = np.asarray(traj.transmitted)
@@ -182,7 +219,7 @@ def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict
         "eps1": args.eps1, "eps2": args.eps2, "mu": args.mu, "g": args.g, "alpha0": args.alpha0,
         "Xi1": parse_spd(args.xi1, x0s.shape[1], "--xi1").tolist(),
         "Xi2": parse_spd(args.xi2, x0s.shape[1], "--xi2").tolist(),
-        "s_max": args.s_max, "umax": args.umax if args.umax > 0 else None,
+        "s_max": args.s_max, "umax": parse_umax(args.umax),
         "alpha_update": args.alpha_update, "profile": args.profile, "weights": str(weights_path),
         "converge_tol": args.converge_tol,
         "certificate": args.certificate,
@@ -200,8 +237,7 @@ def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict
                 "transmission_steps": steps_sent,
                 "savings": 1.0 - len(steps_sent) / args.steps,
                 "x_final": x_final.tolist(),
-                "converged": bool(np.all(np.isfinite(x_final))
-                                  and np.linalg.norm(x_final) <= args.converge_tol),
+                "converged": _converged(x_final, args.converge_tol),
                 "settings": settings,
             }
             x0_text = "(" + ", ".join(f"{float(v):g}" for v in x0s[ix]) + ")"
@@ -210,6 +246,12 @@ def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict
                 label += f", x0={x0_text}"
             runs.append({"record": record, "label": label, "eta": eta[iv, ix]})
     return runs
+
+
+def _converged(x_final: np.ndarray, tol: float) -> bool:
+    """``||x(steps)|| <= tol``; False for a non-finite or overflowing state (no warning)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.all(np.isfinite(x_final)) and np.linalg.norm(x_final) <= tol)
 
 
 def _print_runs(runs) -> None:

@@ -124,8 +124,8 @@ def test_cli_grid_writes_json_lines_and_records_bad_points(tmp_path, capsys, sma
     (["--grid", "delta_rho"], "--grid"),
     (["--grid", "s_max=2,3"], "s_max"),  # default --scheme etc: s_max is not its setting
     (["--search-delta-rho", "0.5,0.1"], "--search-delta-rho"),
-    (["--delta-rho", "-1"], "delta_rho"),
-    (["--vartheta-min", "6"], "vartheta_min"),
+    (["--delta-rho", "-1"], "--delta-rho"),
+    (["--vartheta-min", "6"], "--vartheta-min = 6"),
     (["--solver", "NOSUCH"], "NOSUCH"),
     (["--solver-opt", "novalue"], "--solver-opt"),
     (["--eps-margin", "-1"], "eps"),
