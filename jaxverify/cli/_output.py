@@ -182,3 +182,14 @@ def interrupted(message: str) -> int:
     """Reports a Ctrl-C in one line on stderr (``interrupted: MESSAGE``); returns 130."""
     print(f"interrupted: {message}", file=sys.stderr, flush=True)
     return EXIT_INTERRUPTED
+
+
+def run_with_outputs(name: str, args, body) -> int:
+    """``body(args)`` after checking ``args.json`` and ``args.plot``; Ctrl-C: one line, 130."""
+    check_output_path("--json", args.json)
+    check_output_path("--plot", args.plot, PLOT_SUFFIXES)
+    try:
+        return body(args)
+    except KeyboardInterrupt:
+        return interrupted(f"{name} stopped before it finished")
+

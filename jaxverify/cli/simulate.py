@@ -25,12 +25,7 @@ from jaxverify.cli._common import (
     parse_varthetas,
     read_certificate,
 )
-from jaxverify.cli._output import (
-    PLOT_SUFFIXES,
-    check_output_path,
-    interrupted,
-    write_json_atomic,
-)
+from jaxverify.cli._output import run_with_outputs, write_json_atomic
 from jaxverify.errors import JaxVerifyError
 
 
@@ -118,12 +113,7 @@ def apply_certificate(args) -> None:
 
 def run(args) -> int:
     """``jaxverify simulate``; the output paths are checked first, Ctrl-C exits 130."""
-    check_output_path("--json", args.json)
-    check_output_path("--plot", args.plot, PLOT_SUFFIXES)
-    try:
-        return _run(args)
-    except KeyboardInterrupt:
-        return interrupted("simulate stopped before it finished")
+    return run_with_outputs("simulate", args, _run)
 
 
 def _run(args) -> int:

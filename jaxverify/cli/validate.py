@@ -29,12 +29,7 @@ from jaxverify.cli._common import (
     check_record,
     read_certificate,
 )
-from jaxverify.cli._output import (
-    PLOT_SUFFIXES,
-    check_output_path,
-    interrupted,
-    write_json_atomic,
-)
+from jaxverify.cli._output import interrupted, run_with_outputs, write_json_atomic
 
 MAX_TRAJECTORY_STEPS = 1e13
 """Default of ``--max-trajectory-steps``: samples x varthetas x steps, plus the grid's."""
@@ -93,12 +88,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """``jaxverify validate``; the output paths are checked first, Ctrl-C exits 130."""
-    check_output_path("--json", args.json)
-    check_output_path("--plot", args.plot, PLOT_SUFFIXES)
-    try:
-        return _run(args)
-    except KeyboardInterrupt:
-        return interrupted("validate stopped before it finished")
+    return run_with_outputs("validate", args, _run)
 
 
 def _check_size(args, n_varthetas: int, n: int | None = None, loop=None, net=None) -> str:
