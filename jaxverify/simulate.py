@@ -73,6 +73,15 @@ class Trajectory:
         return jnp.sum(self.transmitted, axis=-1)
 
 
+def trajectory_nbytes(loop: Loop, steps: int, runs: int = 1) -> int:
+    """Memory of ``runs`` float64 :class:`Trajectory` objects of ``steps`` steps: ``eta``
+    ``(steps + 1, z)``, ``u`` and ``u_raw`` ``(steps, m)``, ``alpha`` ``(steps,)``, ``omega``
+    ``(steps, w)`` and the ``transmitted`` flags (1 byte each)."""
+    steps = int(steps)
+    floats = (steps + 1) * loop.z + steps * (2 * loop.plant.m + 1 + loop.plant.w)
+    return int(runs) * (8 * floats + steps)
+
+
 @pytree_dataclass
 class Summary:
     """Per-trajectory figures of a rollout, accumulated in O(1) memory.

@@ -179,19 +179,13 @@ def _run(args) -> int:
     return 0
 
 
-def trajectory_bytes(loop, runs: int, steps: int) -> int:
-    """Memory of the full trajectories of ``runs`` rollouts of ``steps`` steps in float64:
-    per step ``eta`` (z), ``u`` and ``u_raw`` (m each), ``alpha`` (1) and ``omega`` (w), and
-    the ``transmitted`` flag (1 byte)."""
-    floats = loop.z + 2 * loop.plant.m + 1 + loop.plant.w
-    return runs * ((steps + 1) * floats * 8 + steps)
-
-
 def _check_trajectory_size(loop, n_varthetas: int, n_states: int, steps: int) -> None:
     """Refuses (``--steps``) a simulation whose kept trajectories exceed
     :data:`MAX_TRAJECTORY_BYTES`."""
+    from jaxverify.simulate import trajectory_nbytes
+
     runs = n_varthetas * n_states
-    size = trajectory_bytes(loop, runs, steps)
+    size = trajectory_nbytes(loop, steps, runs)
     if size > MAX_TRAJECTORY_BYTES:
         raise CLIError("--steps", f"expected a simulation whose trajectories fit in "
                                   f"{MAX_TRAJECTORY_BYTES / 2**30:g} GiB (every step is kept), "

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxverify.errors import SettingError
-from jaxverify.simulate import CONVERGE_TOL, rollout, rollout_batch
+from jaxverify.simulate import CONVERGE_TOL, rollout, rollout_batch, trajectory_nbytes
 from jaxverify.triggers import DynamicEventTrigger, Periodic
 from jaxverify.validation.sampling import sample_ellipsoid_rows
 
@@ -334,10 +334,9 @@ def trajectory_bytes(loop, net, steps: int, n_trajectories: int = 8) -> int:
     :class:`~jaxverify.simulate.Trajectory` of ``steps`` steps (a worst example being
     re-simulated), and ``n_trajectories`` sample trajectories (``x``, ``u_raw``,
     ``transmitted``, ``alpha``); 8-byte floats."""
-    n, z, m, w = loop.n, loop.z, net.m, loop.plant.w
-    one = (int(steps) + 1) * z + int(steps) * (2 * m + 2 + w)
+    n, m = loop.n, net.m
     kept = int(n_trajectories) * ((int(steps) + 1) * n + int(steps) * (m + 2))
-    return 8 * (2 * one + kept)
+    return 2 * trajectory_nbytes(loop, steps) + 8 * kept
 
 
 def monte_carlo(loop, net, trigger, P1, *, key, samples: int, steps: int,
