@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxverify._atomic import atomic_write
 from jaxverify.certificates.result import Certificate
 from jaxverify.errors import ShapeError
 
@@ -29,12 +30,15 @@ def _colors() -> list[str]:
 
 
 def save_figure(fig, path) -> Path:
-    """Writes ``fig`` to ``path`` (format from the suffix, 130 dpi); returns the path."""
+    """Writes ``fig`` to ``path`` (format from the suffix, 130 dpi) atomically: into a
+    temporary file in the same directory, synced, then :func:`os.replace`; an error or a
+    Ctrl-C while drawing leaves an earlier file at ``path`` whole and no temporary file.
+    Returns the path."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    return path
+    fmt = path.suffix[1:].lower() or None  # the temporary name has no meaningful suffix
+    return atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=130))
 
 
 def _done(fig, path):
@@ -272,4 +276,61 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, tran
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(handles=handles + ax.get_legend_handles_labels()[0], fontsize=7, loc="upper right")
+    return _done(fig, path)
+
+
+def add_ellipse(ax, P1, label: str | None = None, **style):
+    """Draws ``x^T P1 x = 1`` on ``ax`` (2-D), e.g. a second certificate over a validation
+    figure; returns ``ax``."""
+    pts = _ellipse_points(np.asarray(P1, np.float64))
+    ax.plot(pts[:, 0], pts[:, 1], label=label, **{"lw": 1.5, "ls": "--", "color": "k", **style})
+    if label:
+        ax.legend(loc="upper right", fontsize=8)
+    return ax
+
+
+def plot_training(records: list[dict], path=None):
+    """Certified training per outer step (``jaxverify train``'s ``log.jsonl``): the loss, the
+    training-time certified area (not a certificate: the final one is computed anew) and the
+    imitation MSE; steps where phase 1 ran (no certificate) are marked."""
+    steps = np.array([r["step"] for r in records if "mse" in r])
+    get = lambda key: np.array([np.nan if r.get(key) is None else r[key]  # noqa: E731
+                                for r in records if "mse" in r], np.float64)
+    fig = _figure((8, 6))
+    axes = fig.subplots(3, 1, sharex=True)
+    for ax, key, label in zip(axes, ("loss", "area", "mse"),
+                              ("loss", "area (training time)", "imitation MSE")):
+        ax.plot(steps, get(key), marker=".", lw=1.2)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    infeasible = [r["step"] for r in records if r.get("phase") == "phase1"]
+    for s in infeasible:
+        axes[1].axvline(s, color="tab:red", alpha=0.3, lw=0.8)
+    axes[0].set_title("certified training" + (f" (red: {len(infeasible)} steps without a "
+                                              f"certificate, phase 1)" if infeasible else ""),
+                      fontsize=9, loc="left")
+    axes[-1].set_xlabel("outer step")
+    return _done(fig, path)
+
+
+def plot_pareto(points, front=(), path=None):
+    """Certified area against mean transmissions per 2000 steps for a trigger sweep
+    (:func:`jaxverify.training.pareto_sweep`); the Pareto front joined."""
+    fig = _figure((6, 4.5))
+    ax = fig.subplots()
+    ok = [p for p in points if p.area is not None]
+    ax.scatter([p.transmissions for p in ok], [p.area for p in ok], color="tab:blue")
+    for p in ok:
+        ax.annotate(f"eps x{p.eps1 / ok[0].eps1:g}, xi {p.xi_ratio}", (p.transmissions, p.area),
+                    fontsize=7, xytext=(3, 3), textcoords="offset points")
+    if front:
+        ax.plot([p.transmissions for p in front], [p.area for p in front], color="tab:orange",
+                label="Pareto front")
+        ax.legend(fontsize=8)
+    failed = len(points) - len(ok)
+    ax.set_title("trigger co-design" + (f" ({failed} settings without a certificate)"
+                                        if failed else ""), fontsize=9, loc="left")
+    ax.set_xlabel("mean transmissions per 2000 steps")
+    ax.set_ylabel("certified area")
+    ax.grid(alpha=0.3)
     return _done(fig, path)

@@ -23,13 +23,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxverify._progress import progress_line
 from jaxverify._pytree import pytree_dataclass, static_field
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.network import Network, forward
@@ -184,21 +183,47 @@ def _float_dtype(*trees):
     return jnp.result_type(*leaves) if leaves else jnp.result_type(float)
 
 
-def rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summary):
-    """Rollouts of ``B`` trajectories at once, time-major: ``lax.scan`` over ``k`` of a step
-    ``vmap``-ed over the batch.
+def _k_dtype():
+    """The integer dtype of the time index ``k`` (int32, or int64 under x64)."""
+    return jnp.arange(1).dtype
 
-    ``x0s`` is ``(B, n)``; ``varthetas`` is ``(B,)`` (one sampling interval per trajectory) or
-    None. The network is evaluated only at steps where some trajectory of the batch transmits
-    (``lax.cond`` on ``any``): with event-triggered sampling that skips every step between
-    the checks ``k = 0, vartheta, 2 vartheta, ...``. Outputs have a leading ``B`` axis.
-    """
+
+def _carry0(loop, net, trigger, x0s, summary):
+    """The scan's carry at ``k = 0`` for ``(B, n)`` states: ``eta(0) = Col(x0, 0)``, the held
+    state and input, the scheme's state, and with ``summary`` the running maxima."""
     n, z = loop.n, loop.z
     dtype = _float_dtype(loop, net, trigger, x0s)
     x0s = jnp.asarray(x0s).astype(dtype)
     B = x0s.shape[0]
     eta0 = jnp.concatenate([x0s, jnp.zeros((B, z - n), dtype)], axis=1)
-    ks = jnp.arange(steps)
+    init_state = jax.vmap(lambda _: _init_state(trigger, _k_dtype(), dtype))(x0s)
+    u0 = jnp.zeros((B, net.m), dtype)
+    carry = (eta0, x0s, init_state, u0, u0)
+    if not summary:
+        return carry
+    acc0 = (
+        jnp.zeros((B,), jnp.int32),  # transmissions
+        jnp.abs(x0s),  # max |x|
+        _preact1(net, x0s, dtype),  # max |p_1|
+        jnp.zeros((B, net.m), dtype),  # max |u_raw| at transmissions
+        jnp.full((B,), jnp.inf, dtype),  # min alpha
+        jnp.all(jnp.isfinite(eta0), axis=1),  # finite
+    )
+    return carry, acc0
+
+
+def _preact1(net, x, dtype):
+    return jnp.abs(x @ net.weights[0].T + net.biases[0]).astype(dtype)
+
+
+def _scan_segment(loop, net, trigger, carry, k0, varthetas, length, summary):
+    """Steps ``k = k0 .. k0 + length - 1`` from ``carry`` (:func:`_carry0`, or the carry a
+    previous segment returned): ``(carry, outputs)``, the outputs time-major
+    ``(eta(k+1), u, u_raw, transmitted, alpha, omega)``, None with ``summary``. Running the
+    steps in one segment or in several gives the same numbers: each step is the same
+    computation on the same carry."""
+    n = loop.n
+    dtype = (carry[0] if summary else carry)[0].dtype
     v_axis = None if varthetas is None else 0
 
     def trig(v):
@@ -214,8 +239,6 @@ def rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summar
         lambda v, k, eta, x_hat, u, tr, st: _schedule(loop, trig(v), k, eta, x_hat, u, tr, st),
         in_axes=(v_axis, None, 0, 0, 0, 0, 0))
     step_b = jax.vmap(lambda eta, u: step(loop, eta, u))
-    init_state = jax.vmap(lambda _: _init_state(trigger, ks.dtype, dtype))(x0s)
-    u0 = jnp.zeros((B, net.m), dtype)
 
     def advance(carry, k):
         eta, x_hat, state, u, u_raw = carry
@@ -234,31 +257,14 @@ def rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summar
         eta_next = eta_next.astype(dtype)
         return (eta_next, x_hat, state, u, u_raw), (transmit, alpha, omega)
 
-    init = (eta0, x0s, init_state, u0, u0)
+    ks = jnp.asarray(k0, _k_dtype()) + jnp.arange(length, dtype=_k_dtype())
     if not summary:
         def body(carry, k):
             carry, (transmit, alpha, omega) = advance(carry, k)
             eta_next, _, _, u, u_raw = carry
-            return carry, (eta_next, u, u_raw, transmit, alpha, omega)
+            return carry, (eta_next, u, u_raw, transmit, alpha, omega.astype(dtype))
 
-        _, outs = jax.lax.scan(body, init, ks)
-        etas, u, u_raw, transmitted, alpha, omega = (jnp.moveaxis(o, 0, 1) for o in outs)
-        return Trajectory(
-            eta=jnp.concatenate([eta0[:, None], etas], axis=1), u=u, u_raw=u_raw,
-            transmitted=transmitted, alpha=alpha, omega=omega.astype(dtype), n=n,
-        )
-
-    def preact1(x):
-        return jnp.abs(x @ net.weights[0].T + net.biases[0]).astype(dtype)
-
-    acc0 = (
-        jnp.zeros((B,), jnp.int32),  # transmissions
-        jnp.abs(x0s),  # max |x|
-        preact1(x0s),  # max |p_1|
-        jnp.zeros((B, net.m), dtype),  # max |u_raw| at transmissions
-        jnp.full((B,), jnp.inf, dtype),  # min alpha
-        jnp.all(jnp.isfinite(eta0), axis=1),  # finite
-    )
+        return jax.lax.scan(body, carry, ks)
 
     def body_summary(carry, k):
         carry, acc = carry
@@ -269,20 +275,46 @@ def rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summar
         acc = (
             count + transmit.astype(jnp.int32),
             jnp.maximum(mx, jnp.abs(x_next)),
-            jnp.maximum(mp, preact1(x_next)),
+            jnp.maximum(mp, _preact1(net, x_next, dtype)),
             jnp.maximum(mu_, jnp.where(transmit[:, None], jnp.abs(u_raw), 0)),
             jnp.minimum(ma, alpha),
             fin & jnp.all(jnp.isfinite(eta_next), axis=1) & jnp.all(jnp.isfinite(u_raw), axis=1),
         )
         return (carry, acc), None
 
-    ((eta_f, *_), acc), _ = jax.lax.scan(body_summary, (init, acc0), ks)
-    count, mx, mp, mu_, ma, fin = acc
-    x_f = eta_f[:, :n]
+    carry, _ = jax.lax.scan(body_summary, carry, ks)
+    return carry, None
+
+
+def _summary_of(loop, carry, converge_tol) -> Summary:
+    """The :class:`Summary` of a summary-mode carry (after any number of steps)."""
+    (eta_f, *_), (count, mx, mp, mu_, ma, fin) = carry
+    x_f = eta_f[:, :loop.n]
     return Summary(
         x_final=x_f, eta_final=eta_f, transmissions=count, max_abs_x=mx,
         max_abs_preact1=mp, max_abs_u=mu_, min_alpha=ma, finite=fin,
         converged=fin & (jnp.linalg.norm(x_f, axis=1) <= converge_tol),
+    )
+
+
+def rollout_many(loop, net, trigger, x0s, varthetas, converge_tol, steps, summary):
+    """Rollouts of ``B`` trajectories at once, time-major: ``lax.scan`` over ``k`` of a step
+    ``vmap``-ed over the batch.
+
+    ``x0s`` is ``(B, n)``; ``varthetas`` is ``(B,)`` (one sampling interval per trajectory) or
+    None. The network is evaluated only at steps where some trajectory of the batch transmits
+    (``lax.cond`` on ``any``): with event-triggered sampling that skips every step between
+    the checks ``k = 0, vartheta, 2 vartheta, ...``. Outputs have a leading ``B`` axis.
+    """
+    carry0 = _carry0(loop, net, trigger, x0s, summary)
+    carry, outs = _scan_segment(loop, net, trigger, carry0, 0, varthetas, steps, summary)
+    if summary:
+        return _summary_of(loop, carry, converge_tol)
+    eta0 = carry0[0]
+    etas, u, u_raw, transmitted, alpha, omega = (jnp.moveaxis(o, 0, 1) for o in outs)
+    return Trajectory(
+        eta=jnp.concatenate([eta0[:, None], etas], axis=1), u=u, u_raw=u_raw,
+        transmitted=transmitted, alpha=alpha, omega=omega, n=loop.n,
     )
 
 
@@ -309,6 +341,26 @@ def _batch(loop, net, trigger, x0s, varthetas, converge_tol, steps, summary):
 _batch_jit = jax.jit(_batch, static_argnames=("steps", "summary"))
 
 
+def _batch_carry0(loop, net, trigger, x0s, varthetas, summary):
+    """:func:`_carry0` of :func:`_batch`'s flattened batch (``V * N`` rows, vartheta-major)."""
+    if varthetas is not None:
+        x0s = jnp.tile(x0s, (varthetas.shape[0], 1))
+    return _carry0(loop, net, trigger, x0s, summary)
+
+
+def _batch_segment(loop, net, trigger, carry, k0, varthetas, length, summary):
+    """:func:`_scan_segment` of :func:`_batch`'s flattened batch from step ``k0``."""
+    if varthetas is not None:
+        B = (carry[0] if summary else carry)[0].shape[0]
+        varthetas = jnp.repeat(varthetas, B // varthetas.shape[0])
+    return _scan_segment(loop, net, trigger, carry, k0, varthetas, length, summary)
+
+
+_batch_carry0_jit = jax.jit(_batch_carry0, static_argnames=("summary",))
+_batch_segment_jit = jax.jit(_batch_segment, static_argnames=("length", "summary"))
+_summary_jit = jax.jit(_summary_of)
+
+
 def _batch_sharding():
     """Split the initial states over all local devices (e.g. CPU cores exposed with
     ``XLA_FLAGS=--xla_force_host_platform_device_count=2``, or several GPUs)."""
@@ -316,6 +368,22 @@ def _batch_sharding():
 
     mesh = Mesh(np.asarray(jax.local_devices()), ("batch",))
     return NamedSharding(mesh, PartitionSpec("batch"))
+
+
+def check_network_fits(loop: Loop, net: Network) -> None:
+    """The network maps the loop's state (``n`` inputs) to its input (``m`` outputs).
+
+    Raises:
+        ShapeError: naming the first or the last weight matrix and its shape.
+    """
+    n, m = loop.n, loop.plant.m
+    W1, W_last = net.weights[0], net.weights[-1]
+    if net.n != n:
+        raise ShapeError(f"expected a network with n = {n} inputs (the loop's state), got W1 of "
+                         f"shape {tuple(W1.shape)}")
+    if net.m != m:
+        raise ShapeError(f"expected a network with m = {m} outputs (the loop's input), got "
+                         f"W{len(net.weights)} of shape {tuple(W_last.shape)}")
 
 
 def _check(loop, net, trigger, x0_shape, steps) -> None:
@@ -332,13 +400,7 @@ def _check(loop, net, trigger, x0_shape, steps) -> None:
     n = loop.n
     if tuple(x0_shape) != (n,):
         raise ShapeError(f"expected x0 of shape ({n},), got {tuple(x0_shape)}")
-    if net.n != n:
-        raise ShapeError(f"expected W1 of shape ({net.weights[0].shape[0]}, {n}) for a loop "
-                         f"with n = {n}, got {tuple(net.weights[0].shape)}")
-    if net.m != loop.plant.m:
-        raise ShapeError(
-            f"expected a network output of size m = {loop.plant.m}, got {net.m}"
-        )
+    check_network_fits(loop, net)
     if not isinstance(trigger, Periodic):
         for name in ("Xi1", "Xi2"):
             shape = tuple(getattr(trigger, name).shape)
@@ -373,8 +435,8 @@ def rollout(loop: Loop, net: Network, trigger, x0, steps: int, summary: bool = F
 
 
 def rollout_batch(loop: Loop, net: Network, trigger, x0s, steps: int, varthetas=None,
-                  summary: bool = True, chunk_size: int | None = None, progress: bool = False,
-                  converge_tol: float = CONVERGE_TOL):
+                  summary: bool = True, chunk_size: int | None = None, progress=False,
+                  converge_tol: float = CONVERGE_TOL, *, segment_steps: int | None = None):
     """Simulate many initial states, and optionally many sampling intervals, at once.
 
     The work is ``vmap``-ed over ``x0s`` and (when ``varthetas`` is given) over the sampling
@@ -385,6 +447,12 @@ def rollout_batch(loop: Loop, net: Network, trigger, x0s, steps: int, varthetas=
     The chunking runs in Python: call this function outside ``jit``; inside, ``vmap``
     :func:`rollout` instead.
 
+    With ``segment_steps`` the time steps run in segments of that many: one compiled call per
+    segment and chunk, the scan's carry passed from one segment to the next (one compilation
+    for every full segment, one more for a shorter last one). The results are the same, bit
+    for bit, as in one call; in between, a progress line can be shown and a Ctrl-C is
+    honoured (:class:`RolloutInterrupted` carries the steps completed).
+
     Args:
         loop, net, trigger, steps, summary, converge_tol: as in :func:`rollout`.
         x0s: ``(N, n)`` initial states.
@@ -392,11 +460,18 @@ def rollout_batch(loop: Loop, net: Network, trigger, x0s, steps: int, varthetas=
             (Periodic and DynamicEventTrigger only), or None.
         chunk_size: initial states per compiled call (None: all ``N`` in one call); rounded
             up to a multiple of the number of local devices, over which each chunk is split.
-        progress: write a progress line to stderr after each chunk (waits for each chunk).
+        progress: a progress line (:mod:`jaxverify._progress`: True, False or a callable
+            ``progress(name) -> line``) after each chunk, or after each segment with
+            ``segment_steps`` (waits for each).
+        segment_steps: time steps per compiled call (None: all ``steps`` in one).
 
     Returns:
         A :class:`Summary` (default) or :class:`Trajectory` whose fields have leading axes
         ``(V, N)``, or ``(N,)`` when ``varthetas`` is None.
+
+    Raises:
+        RolloutInterrupted: Ctrl-C between two segments (before the first: the plain
+            KeyboardInterrupt).
     """
     x0s = np.asarray(x0s)  # chunks are cut on the host: no per-offset slicing kernels
     shape = tuple(x0s.shape)
@@ -417,6 +492,9 @@ def rollout_batch(loop: Loop, net: Network, trigger, x0s, steps: int, varthetas=
                 or np.any(varthetas < 1)):
             raise SettingError(f"expected varthetas integers >= 1, got {varthetas}")
         varthetas = varthetas.astype(np.int64)
+    if segment_steps is not None and (isinstance(segment_steps, bool) or not isinstance(
+            segment_steps, (int, np.integer)) or segment_steps < 1):
+        raise SettingError(f"expected segment_steps an int >= 1 or None, got {segment_steps!r}")
     n_dev = len(jax.local_devices())
     if chunk_size is None:
         chunk = N
@@ -431,32 +509,127 @@ def rollout_batch(loop: Loop, net: Network, trigger, x0s, steps: int, varthetas=
     pad = n_chunks * chunk - N
     if pad:
         x0s = np.concatenate([x0s, np.repeat(x0s[-1:], pad, axis=0)])
+    parts = [x0s[i * chunk:(i + 1) * chunk] for i in range(n_chunks)]
+    if sharding is not None:
+        parts = [jax.device_put(part, sharding) for part in parts]
     axis = 0 if varthetas is None else 1
-    outs, t0 = [], time.perf_counter()
-    for i in range(n_chunks):
-        part = x0s[i * chunk:(i + 1) * chunk]
-        if sharding is not None:
-            part = jax.device_put(part, sharding)
-        out = _batch_jit(loop, net, trigger, part, varthetas, converge_tol, steps=int(steps),
-                         summary=bool(summary))
-        outs.append(out)
-        if progress:
-            jax.block_until_ready(out)
-            done = min((i + 1) * chunk, N)
-            sys.stderr.write(
-                f"\rrollout_batch: chunk {i + 1}/{n_chunks}, {done}/{N} trajectories, "
-                f"{time.perf_counter() - t0:.1f} s"
-            )
-            sys.stderr.flush()
-    if progress:
-        sys.stderr.write("\n")
+    line = progress_line(progress, "rollout_batch")
+    steps = int(steps)
+    try:
+        if segment_steps is not None and segment_steps < steps:
+            return _segmented(loop, net, trigger, parts, varthetas, steps, int(segment_steps),
+                              bool(summary), converge_tol, line, N, axis)
+        outs = []
+        for i, part in enumerate(parts):
+            out = _batch_jit(loop, net, trigger, part, varthetas, converge_tol, steps=steps,
+                             summary=bool(summary))
+            outs.append(out)
+            if progress:
+                jax.block_until_ready(out)
+                line.update(f"chunk {i + 1}/{n_chunks}, {min((i + 1) * chunk, N)}/{N} "
+                            f"trajectories")
+    finally:
+        line.close()
     if n_chunks == 1 and not pad:
         return outs[0]
-    # Joined on the host: eager device ops would compile once per field and chunk count.
-    return jax.tree.map(
-        lambda *parts: jnp.asarray(
-            np.take(np.concatenate([np.asarray(q) for q in parts], axis=axis), np.arange(N),
-                    axis=axis)
-        ),
-        *outs,
-    )
+    return _join(outs, N, axis)
+
+
+class RolloutInterrupted(KeyboardInterrupt):
+    """Ctrl-C in :func:`rollout_batch` between two segments (``segment_steps``).
+
+    Attributes:
+        result: what :func:`rollout_batch` returns, for the ``steps_completed`` steps run: a
+            :class:`Trajectory` of that many steps, or the :class:`Summary` after them.
+        steps_completed: the steps every trajectory has completed (a whole number of
+            segments); steps: the steps asked for.
+    """
+
+    def __init__(self, result, steps_completed: int, steps: int):
+        super().__init__(f"rollout interrupted after {steps_completed} of {steps} steps")
+        self.result = result
+        self.steps_completed = steps_completed
+        self.steps = steps
+
+
+def _join(parts, N: int, axis: int):
+    """Chunks joined along the batch ``axis``, padding dropped: on the host (eager device ops
+    would compile once per field and chunk count); one part is sliced, not copied."""
+    first_n = (slice(None),) * axis + (slice(0, N),)
+
+    def join(*leaves):
+        whole = np.asarray(leaves[0]) if len(leaves) == 1 else np.concatenate(
+            [np.asarray(q) for q in leaves], axis=axis)
+        return jnp.asarray(whole[first_n])
+
+    return jax.tree.map(join, *parts)
+
+
+def _segmented(loop, net, trigger, parts, varthetas, steps, seg, summary, converge_tol, line,
+               N, axis):
+    """:func:`rollout_batch` in segments of ``seg`` steps: for each segment, every chunk's
+    carry is advanced (one compiled call each), then the segment counts as complete; the
+    trajectories are kept on the host, filled segment by segment."""
+    V = None if varthetas is None else len(varthetas)
+    carries = [_batch_carry0_jit(loop, net, trigger, part, varthetas, summary=summary)
+               for part in parts]
+    kept = [None] * len(parts)  # full mode: per chunk, the host arrays of every field
+    n_seg = math.ceil(steps / seg)
+    runs = N * (V or 1)
+    k = 0
+
+    def result(k):
+        if summary:
+            out = [_summary_jit(loop, carry, converge_tol) for carry in carries]
+        else:
+            out = [_host_trajectory(loop, arrays, k) for arrays in kept]
+        if V is not None:
+            out = [jax.tree.map(lambda a: np.asarray(a).reshape((V, -1) + a.shape[1:]), o)
+                   for o in out]
+        return _join(out, N, axis)
+
+    try:
+        for s in range(n_seg):
+            length = min(seg, steps - k)
+            advanced = []
+            for c, carry in enumerate(carries):
+                carry, outs = _batch_segment_jit(loop, net, trigger, carry, k, varthetas,
+                                                 length=length, summary=summary)
+                if not summary:
+                    if kept[c] is None:
+                        kept[c] = _host_arrays(carries[c][0], outs, steps)
+                    _store(kept[c], outs, k)
+                advanced.append(carry)
+            jax.block_until_ready(advanced)
+            carries, k = advanced, k + length
+            line.update(f"{k}/{steps} steps (segment {s + 1}/{n_seg}) x {runs} runs")
+    except KeyboardInterrupt:
+        if k == 0:
+            raise
+        raise RolloutInterrupted(result(k), k, steps) from None
+    return result(steps)
+
+
+_FIELDS = ("eta", "u", "u_raw", "transmitted", "alpha", "omega")  # the order of the outputs
+
+
+def _host_arrays(eta0, outs, steps: int) -> dict:
+    """Host arrays for ``steps`` steps of a chunk, batch-major, ``eta(0)`` filled in."""
+    arrays = {name: np.empty((o.shape[1], steps + (name == "eta")) + o.shape[2:], o.dtype)
+              for name, o in zip(_FIELDS, outs)}
+    arrays["eta"][:, 0] = np.asarray(eta0)
+    return arrays
+
+
+def _store(arrays: dict, outs, k: int) -> None:
+    """A segment's time-major outputs into the host arrays at steps ``k .. k + L - 1``."""
+    for name, o in zip(_FIELDS, outs):
+        o = np.moveaxis(np.asarray(o), 0, 1)
+        start = k + (name == "eta")  # eta(k + 1) after step k
+        arrays[name][:, start:start + o.shape[1]] = o
+
+
+def _host_trajectory(loop, arrays: dict, k: int) -> Trajectory:
+    """The :class:`Trajectory` of the first ``k`` steps of a chunk's host arrays."""
+    return Trajectory(**{name: a[:, :k + (name == "eta")] for name, a in arrays.items()},
+                      n=loop.n)

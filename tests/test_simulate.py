@@ -373,3 +373,142 @@ def test_bad_inputs():
         rollout_batch(loop, net, Periodic(1), np.zeros(2), 10)
     with pytest.raises(SettingError, match="chunk_size"):
         rollout_batch(loop, net, Periodic(1), np.zeros((2, 2)), 10, chunk_size=0)
+    with pytest.raises(SettingError, match="segment_steps an int >= 1"):
+        rollout_batch(loop, net, Periodic(1), np.zeros((2, 2)), 10, segment_steps=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Segments: the steps run in several compiled calls, the carry passed between them
+
+
+SEG_STEPS = 23  # a step count no other test uses; segment lengths below divide it or not
+
+
+def _segment_cases():
+    etc = paper_etc(2, "paper")
+    return [
+        ("etc", etc, np.array([1, 3]), False, (5, 7, 22)),
+        ("etc-summary", etc, np.array([1, 3]), True, (5, 1)),
+        ("stc", SelfTrigger(0.8, 0.6, 3, np.eye(2), np.eye(2)), None, False, (4,)),
+        ("periodic-summary", Periodic(2), np.array([1, 4]), True, (6,)),
+    ]
+
+
+@pytest.mark.parametrize("name, trig, varthetas, summary, segments", _segment_cases(),
+                         ids=[c[0] for c in _segment_cases()])
+def test_segmented_rollout_is_bit_identical_to_one_call(name, trig, varthetas, summary,
+                                                        segments):
+    """The same numbers, bit for bit, whether the 23 steps run in one call or in segments of
+    5, 7, 22 (not dividing 23), 1 or 4 steps; also with chunks, and for a segment length of
+    at least the step count (one call)."""
+    rng = np.random.default_rng(5)
+    with jax.enable_x64(True):
+        loop, net, _, _, x0_scale = build("small")
+        x0s = rng.uniform(-1, 1, size=(3, 2)) * x0_scale
+        for chunk in (None, 2):
+            ref = _np_tree(rollout_batch(loop, net, trig, x0s, SEG_STEPS, varthetas=varthetas,
+                                         summary=summary, chunk_size=chunk))
+            for seg in (*segments, SEG_STEPS, 100):
+                got = _np_tree(rollout_batch(loop, net, trig, x0s, SEG_STEPS,
+                                             varthetas=varthetas, summary=summary,
+                                             chunk_size=chunk, segment_steps=seg))
+                assert jax.tree.structure(got) == jax.tree.structure(ref)
+                for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got)):
+                    assert a.dtype == b.dtype and a.shape == b.shape, (seg, chunk)
+                    np.testing.assert_array_equal(a, b, err_msg=f"segments of {seg}, chunk {chunk}")
+
+
+def test_segments_compile_once_for_every_full_segment():
+    """41 steps in segments of 8: five full segments share one compilation, the last (1 step)
+    has its own; a second run of other data compiles nothing."""
+    rng = np.random.default_rng(2)
+    loop = systems.pendulum()
+    net = network_from_weights(small_weights(loop), u_max=2.0)
+    before = simulate._batch_segment_jit._cache_size()
+    for _ in range(2):
+        rollout_batch(loop, net, paper_etc(2), rng.uniform(-0.1, 0.1, (3, 2)), 41,
+                      varthetas=[1, 2], summary=False, segment_steps=8)
+    assert simulate._batch_segment_jit._cache_size() - before == 2
+
+
+class _Recorder:
+    """A ``progress`` callable: records the names it was asked for and every update."""
+
+    def __init__(self):
+        self.names, self.updates, self.closed = [], [], 0
+
+    def __call__(self, name):
+        self.names.append(name)
+        return self
+
+    def update(self, text):
+        self.updates.append(text)
+
+    def close(self):
+        self.closed += 1
+
+
+def test_segments_report_progress_and_keep_the_completed_steps_when_interrupted(monkeypatch):
+    """A progress update after each segment; a Ctrl-C in the third segment raises
+    RolloutInterrupted with the first two segments, equal to the first 16 steps of the whole
+    run; a Ctrl-C in the first is the plain KeyboardInterrupt."""
+    rng = np.random.default_rng(4)
+    with jax.enable_x64(True):
+        loop, net, _, _, _ = build("small")
+        x0s = rng.uniform(-0.1, 0.1, (2, 2))
+        trig, vts = paper_etc(2), [1, 3]
+        whole = _np_tree(rollout_batch(loop, net, trig, x0s, 40, varthetas=vts, summary=False))
+        rec = _Recorder()
+        rollout_batch(loop, net, trig, x0s, 40, varthetas=vts, summary=False, segment_steps=8,
+                      progress=rec)
+        assert rec.names == ["rollout_batch"] and rec.closed == 1
+        assert rec.updates[0] == "8/40 steps (segment 1/5) x 4 runs"
+        assert len(rec.updates) == 5 and rec.updates[-1].startswith("40/40 steps")
+
+        real, calls = simulate._batch_segment_jit, []
+
+        def third_interrupts(*args, **kwargs):
+            calls.append(kwargs["length"])
+            if len(calls) == stop_at:
+                raise KeyboardInterrupt
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(simulate, "_batch_segment_jit", third_interrupts)
+        stop_at = 3
+        with pytest.raises(simulate.RolloutInterrupted) as caught:
+            rollout_batch(loop, net, trig, x0s, 40, varthetas=vts, summary=False,
+                          segment_steps=8)
+        exc = caught.value
+        assert isinstance(exc, KeyboardInterrupt)
+        assert exc.steps_completed == 16 and exc.steps == 40
+        part = _np_tree(exc.result)
+        assert part.eta.shape == (2, 2, 17, loop.z) and part.transmitted.shape == (2, 2, 16)
+        np.testing.assert_array_equal(part.eta, whole.eta[:, :, :17])
+        for field in ("u", "u_raw", "transmitted", "alpha", "omega"):
+            np.testing.assert_array_equal(getattr(part, field), getattr(whole, field)[:, :, :16])
+        calls.clear()
+        stop_at = 1
+        with pytest.raises(KeyboardInterrupt) as caught:
+            rollout_batch(loop, net, trig, x0s, 40, varthetas=vts, summary=True, segment_steps=8)
+        assert type(caught.value) is KeyboardInterrupt
+
+
+def test_rollout_batch_progress_after_each_chunk():
+    loop = systems.pendulum()
+    net = network_from_weights(small_weights(loop))
+    rec = _Recorder()
+    rollout_batch(loop, net, Periodic(1), np.zeros((5, 2)), 10, chunk_size=2, progress=rec)
+    assert rec.updates == ["chunk 1/3, 2/5 trajectories", "chunk 2/3, 4/5 trajectories",
+                           "chunk 3/3, 5/5 trajectories"] and rec.closed == 1
+
+
+def test_check_network_fits_names_the_weight_matrix():
+    loop = systems.pendulum()
+    rng = np.random.default_rng(0)
+    simulate.check_network_fits(loop, network_from_weights([rng.normal(size=(1, 2))]))
+    with pytest.raises(ShapeError, match=r"n = 2 inputs .* got W1 of shape \(4, 3\)"):
+        simulate.check_network_fits(loop, network_from_weights(
+            [rng.normal(size=(4, 3)), rng.normal(size=(1, 4))]))
+    with pytest.raises(ShapeError, match=r"m = 1 outputs .* got W2 of shape \(2, 4\)"):
+        simulate.check_network_fits(loop, network_from_weights(
+            [rng.normal(size=(4, 2)), rng.normal(size=(2, 4))]))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -89,11 +90,37 @@ def parse_umax(value: float, flag: str = "--umax") -> float | None:
     return float(value) if value > 0 else None
 
 
+TRIGGER_FLAGS = {
+    "--eps1": ("eps1", {"lo": 0, "hi": 1},
+               "epsilon_1 of (as2), (st2); used by --scheme etc and stc"),
+    "--eps2": ("eps2", {"lo": 0, "hi": 1},
+               "epsilon_2 of (as2), (st2); used by --scheme etc and stc"),
+    "--mu": ("mu", {"lo": 0, "hi": 1, "hi_open": True}, "mu of (as3); used by --scheme etc"),
+    "--alpha0": ("alpha0", {"lo": 0}, "alpha(0) of (as3); used by --scheme etc"),
+}
+"""The trigger's numeric flags: ``flag -> (attribute, bounds, what it is)``; the bounds are
+those of :mod:`jaxverify.triggers`, checked here so that the error names the flag."""
+SCHEME_FLAGS = {"etc": ("--eps1", "--eps2", "--mu", "--alpha0"), "stc": ("--eps1", "--eps2"),
+                "periodic": ()}
+"""The flags of :data:`TRIGGER_FLAGS` each scheme uses."""
+
+
+def check_trigger_flags(args, flags) -> None:
+    """Each of ``flags`` (keys of :data:`TRIGGER_FLAGS`) that ``args`` sets (not None) is in
+    its range, else :class:`CLIError` naming it, e.g. ``--mu: expected a finite number in
+    [0, 1) (mu of (as3); used by --scheme etc), got 1``."""
+    for flag in flags:
+        attr, bounds, what = TRIGGER_FLAGS[flag]
+        value = getattr(args, attr, None)
+        if value is not None:
+            check_number(flag, value, **bounds, note=f" ({what})")
+
+
 def check_g(mu: float, g: float, flag: str = "--g",
-            where: str = "Remark 1, the --etc settings") -> None:
+            where: str = "Remark 1; used by --scheme etc") -> None:
     """``g > 0`` with ``1 - mu - 1/g >= 0`` (Remark 1; README: refused with exit 2). The library
     admits ``g = 0`` (no ``beta`` term in (asl)); on the command line it is a typo. A ``mu``
-    outside ``[0, 1)`` is left to the trigger's own check (``--etc settings``)."""
+    outside ``[0, 1)`` is left to :func:`check_trigger_flags` (``--mu``)."""
     if not (np.isfinite(mu) and 0 <= mu < 1):
         return
     g_min = 1.0 / (1.0 - mu)
@@ -102,25 +129,22 @@ def check_g(mu: float, g: float, flag: str = "--g",
                              f"g >= 1/(1 - mu) = {g_min:g} for mu = {mu:g}; got {g:g}")
 
 
-def check_network(net, loop, *, flag: str = "--weights", hidden_layer: bool = False,
-                  bias_free: bool = False) -> None:
-    """The network fits the loop: ``loop.n`` inputs (the pendulum's state) and
-    ``loop.plant.m`` outputs; with ``hidden_layer`` at least one hidden layer, with
-    ``bias_free`` no biases (what the certificates need). Raises :class:`CLIError` naming
-    ``flag``."""
-    W1, W_last = net.weights[0], net.weights[-1]
-    if net.n != loop.n:
-        raise CLIError(flag, f"expected a network with {loop.n} inputs (the pendulum's state), "
-                             f"got W1 of shape {tuple(W1.shape)}")
-    if net.m != loop.plant.m:
-        raise CLIError(flag, f"expected a network with {loop.plant.m} output (the pendulum's "
-                             f"input u), got W{len(net.weights)} of shape "
-                             f"{tuple(W_last.shape)}")
-    if hidden_layer and not net.widths:
-        raise CLIError(flag, f"expected at least one hidden layer (W1, W2, ...: the sector "
-                             f"argument of Lemma 1 needs one), got the single layer W1 of "
-                             f"shape {tuple(W1.shape)}")
-    if bias_free and net.has_bias:
+def check_network(net, loop, *, flag: str = "--weights", certificate: bool = False) -> None:
+    """The network fits the loop (``loop.n`` inputs, ``loop.plant.m`` outputs); with
+    ``certificate`` also what the certificates need: a hidden layer
+    (:func:`~jaxverify.certificates.problem.check_sizes`) and no biases. The library's
+    :class:`~jaxverify.errors.ShapeError` becomes a :class:`CLIError` naming ``flag``."""
+    from jaxverify.errors import ShapeError
+
+    if certificate:
+        from jaxverify.certificates.problem import check_sizes as check
+    else:
+        from jaxverify.simulate import check_network_fits as check
+    try:
+        check(loop, net)
+    except ShapeError as exc:
+        raise CLIError(flag, str(exc)) from None
+    if certificate and net.has_bias:
         which = [f"b{i + 1}" for i, b in enumerate(net.biases) if np.any(np.asarray(b) != 0)]
         raise CLIError(flag, f"expected a bias-free network (Section 3.2: the equilibrium is "
                              f"x* = 0), got non-zero {', '.join(which)}")
@@ -208,10 +232,23 @@ TRUST_HELP = ("use the certificate without re-checking it first (by default ever
               "output records that it was not checked")
 
 
+class LoadedCertificate(NamedTuple):
+    """A certificate file as :func:`read_certificate` reads it."""
+
+    cert: Any
+    """The :class:`~jaxverify.certificates.Certificate`."""
+    net: Any
+    """The network, loaded once (with the recorded ``u_max``)."""
+    check: Any
+    """The :class:`~jaxverify.certificates.CheckReport` (None: trusted without a check)."""
+    weights_path: Path
+    """Where the network was loaded from."""
+
+
 def read_certificate(path: str, weights: str | None = None, *, trust: bool = False,
-                     refuse: bool = True, flag: str = "--certificate"):
-    """``(certificate, network, check)`` of the certificate file ``path``: the network from
-    ``weights`` (default the recorded path) with the recorded ``u_max``, and the report of
+                     refuse: bool = True, flag: str = "--certificate") -> LoadedCertificate:
+    """The certificate file ``path``, its network from ``weights`` (default the recorded path)
+    with the recorded ``u_max``, and the report of
     :func:`~jaxverify.certificates.check_certificate` (None with ``trust``).
 
     Raises:
@@ -228,12 +265,13 @@ def read_certificate(path: str, weights: str | None = None, *, trust: bool = Fal
             cert = Certificate.from_json_dict(doc)
         except JaxVerifyError as exc:
             raise CLIError(flag, str(exc)) from None
-        net, _ = load_network(weights or cert.settings.get("weights"), cert.settings.get("u_max"))
+        net, weights_path = load_network(weights or cert.settings.get("weights"),
+                                         cert.settings.get("u_max"))
         report = None if trust else check_certificate(cert, net, doc=doc)
     if refuse and report is not None and not report.ok:
         raise CertificateRefused(f"{path} failed the check: {report.first_failure} (see "
                                  f"`jaxverify check {path}`; --trust-certificate uses it anyway)")
-    return cert, net, report
+    return LoadedCertificate(cert, net, report, weights_path)
 
 
 def check_record(report) -> dict:

@@ -1,6 +1,8 @@
 """How the ``jaxverify`` commands write their results (``shared/DESIGN.md``, Style): output
 paths checked before any work, JSON written atomically, JSON lines appended under a lock and
-synced line by line, and an interrupt that keeps what is complete and exits 130.
+synced line by line, an interrupt that keeps what is complete and exits 130, and the progress
+line of long runs (:class:`ProgressLine`, the library's own: the commands hand it to the
+library as its ``progress`` callback).
 """
 
 from __future__ import annotations
@@ -8,13 +10,17 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import secrets
 import sys
 import tempfile
 from pathlib import Path
 from typing import Self
 
+from jaxverify._atomic import atomic_write
+from jaxverify._progress import ProgressLine
 from jaxverify.cli._common import EXIT_INTERRUPTED, CLIError
+
+__all__ = ["PLOT_SUFFIXES", "JsonLinesSink", "ProgressLine", "check_output_path", "interrupted",
+           "run_with_outputs", "write_json_atomic"]
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 """The figure formats of ``--plot``."""
@@ -114,19 +120,8 @@ def write_json_atomic(path: str | os.PathLike, obj, *, indent: int = 2) -> Path:
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
     """
-    out = Path(path)
     text = json.dumps(obj, indent=indent)
-    tmp = out.with_name(f".{out.name}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # mode as umask allows
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    out = atomic_write(path, lambda f: f.write(text), binary=False)
     _fsync_dir(out.parent)
     return out
 

@@ -26,6 +26,7 @@ from jaxverify.cli._common import (
     check_g,
     check_network,
     check_number,
+    check_trigger_flags,
     exit_codes_epilog,
     load_network,
     parse_floats,
@@ -98,7 +99,10 @@ def add_parser(sub) -> None:
                         "size; default none)")
     p.add_argument("--solver-opt", action="append", default=[], metavar="KEY=VALUE",
                    help="solver keyword (repeatable), e.g. tol_feas=1e-8 or "
-                        "chordal_decomposition_enable=false")
+                        "chordal_decomposition_enable=false; checked before the build: the "
+                        "IPM's against its options, a cvxpy solver's (CLARABEL, SCS, ...) by a "
+                        "trial solve of a 2 x 2 SDP with them, which also refuses a solver "
+                        "that cannot solve SDPs")
     p.add_argument("--eps-margin", type=float, default=None,
                    help="margin imposed on strict LMIs in the solve (default 1e-5, at least "
                         "1e-9); the float64 check still only needs 1e-9")
@@ -147,12 +151,10 @@ def _check_settings(args) -> None:
     for flag, value in (("--delta-sigma", args.delta_sigma), ("--xi-ratio", args.xi_ratio)):
         if value is not None:
             check_number(flag, value, lo=0, lo_open=True)
-    for flag, value in (("--eps1", args.eps1), ("--eps2", args.eps2)):
-        if value is not None:
-            check_number(flag, value, lo=0, hi=1)
+    check_trigger_flags(args, ("--eps1", "--eps2"))  # when given (None: the scheme's default)
     if args.scheme == "etc":
-        check_number("--mu", args.mu, lo=0, hi=1, hi_open=True)
-        check_g(args.mu, args.g, where="Remark 1, Theorem 1")
+        check_trigger_flags(args, ("--mu",))
+        check_g(args.mu, args.g, where="Remark 1, Theorem 1; used by --scheme etc")
     if args.eps_margin is not None:
         from jaxverify.sdp import SolverOptions
 
@@ -162,9 +164,10 @@ def _check_settings(args) -> None:
         check_number("--nonstrict-margin", args.nonstrict_margin, lo=0)
 
 
-def _check_solvers(options) -> None:
-    """``--solver`` and ``--fallback`` name available solvers (cvxpy is imported only for a
-    name that is not built in)."""
+def _check_solvers(options, user_keys=()) -> None:
+    """``--solver`` and ``--fallback`` name available solvers; a cvxpy solver must solve SDPs
+    and take its options (``user_keys``: those of ``--solver-opt``), tried before the build
+    (:func:`_check_cvxpy_solver`; cvxpy is imported only for a name that is not built in)."""
     from jaxverify.sdp.solve import BUILTIN_SOLVERS, available_solvers
 
     for flag, name in (("--solver", options.solver), ("--fallback", options.fallback)):
@@ -174,6 +177,8 @@ def _check_solvers(options) -> None:
         if name not in names:
             extra = " or none" if flag == "--fallback" else ""
             raise CLIError(flag, f"expected a solver in {', '.join(names)}{extra}, got {name!r}")
+        _check_cvxpy_solver(flag, name, options.kwargs_for(name),
+                            user_keys if flag == "--solver" else ())
 
 
 def _check_ipm_opts(opts: dict) -> None:
@@ -195,27 +200,64 @@ def _check_ipm_opts(opts: dict) -> None:
             raise CLIError("--solver-opt", f"expected {key} {what}, got {key}={value!r}")
 
 
-def _check_clarabel_opts(opts: dict) -> None:
-    """``--solver-opt`` of Clarabel: set on a ``clarabel.DefaultSettings`` as cvxpy does, so that
-    an unknown key or a value of the wrong type is refused before the build (cvxpy would raise
-    a TypeError at the solve)."""
+_PROBE_ITER_KEYS = {"SCS": "max_iters", "CLARABEL": "max_iter"}
+"""The iteration limit of the cvxpy solvers whose trial solve :func:`_check_cvxpy_solver`
+caps at one iteration (so that no option, such as a zero tolerance, can make it run long)."""
+
+
+def _trial_solve(name: str, kwargs: dict) -> Exception | None:
+    """Solves ``min trace X s.t. X >= 0, X_11 = 1`` (a 2 x 2 SDP) with the cvxpy solver ``name``
+    and ``kwargs`` as :func:`jaxverify.sdp.solve` would pass them: the error it raises (an
+    unknown keyword, a value of the wrong type, a solver that cannot solve SDPs), or None."""
+    import warnings
+
+    import cvxpy as cp
+
+    X = cp.Variable((2, 2), symmetric=True)
+    problem = cp.Problem(cp.Minimize(cp.trace(X)), [X >> 0, X[0, 0] == 1])
     try:
-        import clarabel
-    except ImportError:  # not installed: --solver CLARABEL is refused by _check_solvers
-        return
-    settings = clarabel.DefaultSettings()
-    for key, value in opts.items():
-        if key in ("use_quad_obj", "accept_unknown"):  # cvxpy's own keys
+        with warnings.catch_warnings():  # "inaccurate" after one iteration: not the user's
+            warnings.simplefilter("ignore")
+            problem.solve(solver=name, **kwargs)
+    except (TypeError, ValueError, cp.error.SolverError) as exc:
+        return exc
+    return None
+
+
+def _check_cvxpy_solver(flag: str, name: str, kwargs: dict, user_keys=()) -> None:
+    """A cvxpy solver and its options, before the build: trial solves of a 2 x 2 SDP
+    (:func:`_trial_solve`) with every option, the iteration limit capped at 1 where its key is
+    known (:data:`_PROBE_ITER_KEYS`; so that no option, such as a zero tolerance, makes the
+    trial long), and with the limit given, alone. A solver that cannot solve SDPs is a
+    :class:`CLIError` naming ``flag`` (``--solver``, ``--fallback``); an option it refuses, one
+    naming ``--solver-opt`` and the first key of ``user_keys`` that it refuses alone."""
+    import cvxpy as cp
+
+    iter_key = _PROBE_ITER_KEYS.get(name)
+
+    def trial(opts: dict, cap: bool = True) -> Exception | None:
+        opts = {k: v for k, v in opts.items() if k != "verbose"}  # cvxpy's own; no output
+        if cap and iter_key is not None:
+            opts[iter_key] = 1
+        return _trial_solve(name, opts)
+
+    trials = [(kwargs, True)] + ([({iter_key: kwargs[iter_key]}, False)]
+                                 if iter_key in kwargs else [])
+    for opts, cap in trials:
+        exc = trial(opts, cap)
+        if exc is None:
             continue
-        try:
-            setattr(settings, key, value)
-        except AttributeError:
-            raise CLIError("--solver-opt", f"expected a Clarabel setting (e.g. tol_feas, "
-                                           f"max_iter, chordal_decomposition_enable), got "
-                                           f"{key!r}") from None
-        except (TypeError, ValueError, OverflowError) as exc:
-            raise CLIError("--solver-opt", f"expected a valid value of the Clarabel setting "
-                                           f"{key}, got {key}={value!r} ({exc})") from None
+        if isinstance(exc, cp.error.SolverError):
+            if "cannot solve this problem" in str(exc):
+                raise CLIError(flag, f"expected a solver of semidefinite programs, got {name!r} "
+                               f"(cvxpy: {' '.join(str(exc).split())})")
+            continue  # the options were taken; the 1-iteration trial itself failed
+        key = next((k for k in user_keys if k in opts
+                    and trial({k: opts[k]}, cap=k != iter_key) is not None), None)
+        got = f"{key}={opts[key]!r}" if key else "these settings together"
+        raise CLIError("--solver-opt", f"expected settings that the solver {name} accepts, got "
+                                       f"{got} ({type(exc).__name__}: "
+                                       f"{' '.join(str(exc).split())})")
 
 
 def _parse_solver_opts(items: list[str], solver: str = "IPM") -> dict:
@@ -237,8 +279,6 @@ def _parse_solver_opts(items: list[str], solver: str = "IPM") -> dict:
         out[key.strip()] = value
     if solver.upper() == "IPM":
         _check_ipm_opts(out)
-    elif solver.upper() == "CLARABEL":
-        _check_clarabel_opts(out)
     return out
 
 
@@ -303,14 +343,15 @@ def _run(args, sink: JsonLinesSink | None) -> int:
                if v is not None}
     clarabel = dict(CLARABEL_TOLERANCES)
     solver_kwargs = clarabel if args.solver.upper() == "CLARABEL" else {}
-    solver_kwargs.update(_parse_solver_opts(args.solver_opt, args.solver))
+    user_opts = _parse_solver_opts(args.solver_opt, args.solver)
+    solver_kwargs.update(user_opts)
     fallback_kwargs = clarabel if fallback is not None and fallback.upper() == "CLARABEL" else {}
     try:
         options = SolverOptions(solver=args.solver, fallback=fallback, solver_kwargs=solver_kwargs,
                                 fallback_kwargs=fallback_kwargs, **margins)
     except JaxVerifyError as exc:
         raise CLIError("--solver", str(exc)) from None
-    _check_solvers(options)
+    _check_solvers(options, tuple(user_opts))
     u_max = parse_umax(args.umax)
     base = {"delta_rho": args.delta_rho, "delta_sigma": args.delta_sigma,
             "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
@@ -320,7 +361,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     with jax.enable_x64(True):
         net, weights_path = load_network(args.weights, u_max)
         loop = pendulum(profile=args.profile, with_sector=args.with_sector)
-        check_network(net, loop, hidden_layer=True, bias_free=True)
+        check_network(net, loop, certificate=True)
         base["weights_path"] = weights_path
 
         def certify(overrides):

@@ -27,8 +27,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    _, _, report = read_certificate(args.certificate, args.weights, refuse=False,
-                                    flag="CERT.json")
+    report = read_certificate(args.certificate, args.weights, refuse=False,
+                              flag="CERT.json").check
     if report.ok:
         print(f"check: passed ({len(report.lmi_max_eig)} LMIs re-evaluated in float64, "
               f"{report.seconds:.2f} s)")

@@ -1,5 +1,12 @@
 """``jaxverify simulate``: the pendulum loop under periodic, event-triggered or self-triggered
-sampling; prints the transmission counts, writes JSON (atomically) and a figure."""
+sampling; prints the transmission counts, writes JSON (atomically) and a figure.
+
+A run longer than one segment (:func:`segment_steps`) is simulated segment by segment
+(:func:`jaxverify.simulate.rollout_batch` with ``segment_steps``; the same numbers as in one
+call), with a progress line on stderr once it takes a few seconds; a Ctrl-C between two
+segments keeps the steps completed: ``--json`` gets the runs up to there, each marked
+``"interrupted": true`` with ``steps_completed``, and the command exits 130.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +16,7 @@ from jaxverify.cli._common import (
     MAX_INTERVAL,
     MAX_STEPS,
     MAX_TRAJECTORY_BYTES,
+    SCHEME_FLAGS,
     TRUST_HELP,
     UMAX_HELP,
     WEIGHTS_HELP,
@@ -17,6 +25,7 @@ from jaxverify.cli._common import (
     check_network,
     check_number,
     check_record,
+    check_trigger_flags,
     exit_codes_epilog,
     load_network,
     parse_spd,
@@ -25,8 +34,27 @@ from jaxverify.cli._common import (
     parse_varthetas,
     read_certificate,
 )
-from jaxverify.cli._output import run_with_outputs, write_json_atomic
+from jaxverify.cli._output import (
+    ProgressLine,
+    interrupted,
+    run_with_outputs,
+    write_json_atomic,
+)
 from jaxverify.errors import JaxVerifyError
+
+SEGMENT_STEPS = 100_000
+"""The most time steps simulated in one compiled call (a few tenths of a second for the
+paper's network and a few runs)."""
+SEGMENT_TRAJECTORY_STEPS = 2**22
+"""The most trajectory-steps (runs x steps) of one segment: about 240 MiB of trajectories."""
+MIN_SEGMENT_STEPS = 100
+
+
+def segment_steps(runs: int) -> int:
+    """Time steps per segment for ``runs`` runs: :data:`SEGMENT_STEPS`, fewer for many runs
+    (at most :data:`SEGMENT_TRAJECTORY_STEPS` trajectory-steps), at least
+    :data:`MIN_SEGMENT_STEPS`."""
+    return max(MIN_SEGMENT_STEPS, min(SEGMENT_STEPS, SEGMENT_TRAJECTORY_STEPS // max(runs, 1)))
 
 
 def add_parser(sub) -> None:
@@ -42,16 +70,22 @@ def add_parser(sub) -> None:
     p.add_argument("--steps", type=int, default=800,
                    help=f"number of time steps, 1 to {MAX_STEPS}; every step of every run is "
                         f"kept, and a simulation whose trajectories (all runs together) would "
-                        f"take more than {MAX_TRAJECTORY_BYTES / 2**30:g} GiB is refused")
+                        f"take more than {MAX_TRAJECTORY_BYTES / 2**30:g} GiB is refused; more "
+                        f"than {SEGMENT_STEPS} steps run in segments (the same results), with a "
+                        f"progress line, and a Ctrl-C keeps the steps completed (in --json, "
+                        f"marked \"interrupted\": true)")
     p.add_argument("--vartheta", default="4",
                    help=f"sampling interval(s) for periodic/etc, integers in [1, {MAX_INTERVAL}]; "
                         f"a list runs them batched")
-    p.add_argument("--eps1", type=float, default=0.003, help="epsilon_1 of (as2) or (st2)")
-    p.add_argument("--eps2", type=float, default=0.002, help="epsilon_2 of (as2) or (st2)")
-    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3)")
+    p.add_argument("--eps1", type=float, default=0.003,
+                   help="epsilon_1 of (as2) or (st2), in [0, 1] (--scheme etc, stc)")
+    p.add_argument("--eps2", type=float, default=0.002,
+                   help="epsilon_2 of (as2) or (st2), in [0, 1] (--scheme etc, stc)")
+    p.add_argument("--mu", type=float, default=0.05, help="mu of (as3), in [0, 1) (--scheme etc)")
     p.add_argument("--g", type=float, default=500.0,
-                   help="g of (asl): g > 0 with 1 - mu - 1/g >= 0 (Remark 1)")
-    p.add_argument("--alpha0", type=float, default=0.0, help="alpha(0) >= 0 of (as3)")
+                   help="g of (asl): g > 0 with 1 - mu - 1/g >= 0 (Remark 1; --scheme etc)")
+    p.add_argument("--alpha0", type=float, default=0.0,
+                   help="alpha(0) >= 0 of (as3) (--scheme etc)")
     p.add_argument("--xi1", default="1,0;0,1", help="Xi_1 as 'a,b;c,d' (symmetric, positive definite)")
     p.add_argument("--xi2", default="1,0;0,1", help="Xi_2 as 'a,b;c,d' (symmetric, positive definite)")
     p.add_argument("--s-max", type=int, default=10,
@@ -81,16 +115,22 @@ def _matrix_arg(value) -> str:
     return ";".join(",".join(repr(float(v)) for v in row) for row in np.asarray(value, float))
 
 
-def apply_certificate(args) -> None:
-    """Overrides ``args`` of ``simulate`` with the trigger, the IQC filter, ``u_max`` and the
-    weights of ``args.certificate`` (:func:`~jaxverify.certificates.trigger_from_certificate`)."""
+def apply_certificate(args):
+    """Overrides ``args`` of ``simulate`` with the trigger, the IQC filter and ``u_max`` of
+    ``args.certificate`` (:func:`~jaxverify.certificates.trigger_from_certificate`); returns the
+    :class:`~jaxverify.cli._common.LoadedCertificate`, whose network (loaded and checked
+    once) the simulation uses."""
     import jax
 
-    from jaxverify.certificates import filter_profile, loop_from_settings, trigger_from_certificate
+    from jaxverify.certificates import (
+        filter_profile,
+        loop_from_settings,
+        trigger_from_certificate,
+    )
 
-    cert, _, check = read_certificate(args.certificate, args.weights,
-                                      trust=args.trust_certificate)
-    args.certificate_check = check_record(check)
+    loaded = read_certificate(args.certificate, args.weights, trust=args.trust_certificate)
+    cert = loaded.cert
+    args.certificate_check = check_record(loaded.check)
     st = cert.settings
     with jax.enable_x64(True):
         try:
@@ -107,8 +147,7 @@ def apply_certificate(args) -> None:
         args.s_max = trigger.s_max
     args.umax = float(st["u_max"]) if st.get("u_max") else 0.0
     args.profile = filter_profile(st)
-    if args.weights is None and st.get("weights"):
-        args.weights = st["weights"]
+    return loaded
 
 
 def run(args) -> int:
@@ -122,10 +161,10 @@ def _run(args) -> int:
 
     from jaxverify import simulate, systems, triggers
 
-    if args.certificate:
-        apply_certificate(args)
+    loaded = apply_certificate(args) if args.certificate else None
     check_number("--steps", args.steps, lo=1, hi=MAX_STEPS, integer=True)
     check_number("--s-max", args.s_max, lo=1, hi=MAX_INTERVAL, integer=True)
+    check_trigger_flags(args, SCHEME_FLAGS[args.scheme])
     if args.scheme == "etc":
         check_g(args.mu, args.g)
     check_number("--converge-tol", args.converge_tol, lo=0, lo_open=True)
@@ -133,7 +172,8 @@ def _run(args) -> int:
     u_max = parse_umax(args.umax)
     with jax.enable_x64(True):
         loop = systems.pendulum(profile=args.profile)
-        net, weights_path = load_network(args.weights, u_max)
+        net, weights_path = ((loaded.net, loaded.weights_path) if loaded is not None
+                             else load_network(args.weights, u_max))
         check_network(net, loop)
         n = net.n
         x0s = parse_states(args.x0, n, "--x0")
@@ -155,14 +195,21 @@ def _run(args) -> int:
                     eps1=jnp.asarray(args.eps1), eps2=jnp.asarray(args.eps2), s_max=args.s_max,
                     Xi1=jnp.asarray(xi1), Xi2=jnp.asarray(xi2),
                 )
-        except JaxVerifyError as exc:
-            raise CLIError(f"--{args.scheme} settings", str(exc)) from None
+        except JaxVerifyError as exc:  # the flags were checked above; what is left
+            raise CLIError(f"--scheme {args.scheme}", str(exc)) from None
         batch_varthetas = jnp.asarray(varthetas) if varthetas else None
-        traj = simulate.rollout_batch(
-            loop, net, trigger, jnp.asarray(x0s), args.steps, varthetas=batch_varthetas,
-            summary=False,
-        )
-        runs = _runs_from_trajectory(traj, args, varthetas, x0s, weights_path)
+        steps_done, seg = args.steps, segment_steps(len(x0s) * (len(varthetas) or 1))
+        try:
+            traj = simulate.rollout_batch(
+                loop, net, trigger, jnp.asarray(x0s), args.steps, varthetas=batch_varthetas,
+                summary=False, segment_steps=seg,
+                progress=(lambda _: ProgressLine("simulate")) if args.steps > seg else False,
+            )
+        except simulate.RolloutInterrupted as exc:
+            traj, steps_done = exc.result, exc.steps_completed
+        runs = _runs_from_trajectory(traj, args, varthetas, x0s, weights_path, steps_done)
+    if steps_done < args.steps:
+        return _keep_interrupted(args, runs, steps_done)
     _print_runs(runs)
     if args.json:
         print(f"wrote {write_json_atomic(args.json, [r['record'] for r in runs])}")
@@ -177,6 +224,15 @@ def _run(args) -> int:
         path = save_figure(fig, args.plot)
         print(f"wrote {path}")
     return 0
+
+
+def _keep_interrupted(args, runs, steps_done: int) -> int:
+    """A Ctrl-C after ``steps_done`` steps: the runs up to there to ``--json``; 130."""
+    what = f"{steps_done} of {args.steps} steps of {len(runs)} runs"
+    if not args.json:
+        return interrupted(f"simulate stopped after {what}; no --json, nothing kept")
+    path = write_json_atomic(args.json, [r["record"] for r in runs])
+    return interrupted(f"kept the first {what} in {path}")
 
 
 def _check_trajectory_size(loop, n_varthetas: int, n_states: int, steps: int) -> None:
@@ -194,7 +250,10 @@ def _check_trajectory_size(loop, n_varthetas: int, n_states: int, steps: int) ->
                                   f"steps, states or varthetas")
 
 
-def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict]:
+def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path,
+                          steps_done: int) -> list[dict]:
+    """One record per run; after a Ctrl-C (``steps_done < args.steps``) of the steps done,
+    marked ``interrupted``, with ``converged`` None (not decided)."""
     eta = np.asarray(traj.eta)
     sent = np.asarray(traj.transmitted)
     if not varthetas:  # (N, ...) -> (1, N, ...)
@@ -215,13 +274,15 @@ def _runs_from_trajectory(traj, args, varthetas, x0s, weights_path) -> list[dict
             steps_sent = np.flatnonzero(sent[iv, ix]).tolist()
             x_final = eta[iv, ix, -1, : x0s.shape[1]]
             vartheta = varthetas[iv] if varthetas else None
+            done = steps_done == args.steps
             record = {
                 "scheme": args.scheme, "vartheta": vartheta, "steps": args.steps,
+                "steps_completed": steps_done, "interrupted": not done,
                 "x0": x0s[ix].tolist(), "transmissions": len(steps_sent),
                 "transmission_steps": steps_sent,
-                "savings": 1.0 - len(steps_sent) / args.steps,
+                "savings": 1.0 - len(steps_sent) / steps_done,
                 "x_final": x_final.tolist(),
-                "converged": _converged(x_final, args.converge_tol),
+                "converged": _converged(x_final, args.converge_tol) if done else None,
                 "settings": settings,
             }
             x0_text = "(" + ", ".join(f"{float(v):g}" for v in x0s[ix]) + ")"

@@ -23,13 +23,18 @@ import math
 
 from jaxverify.cli._common import (
     EXIT_NEGATIVE,
-    CLIError,
-    exit_codes_epilog,
     TRUST_HELP,
+    CLIError,
     check_record,
+    exit_codes_epilog,
     read_certificate,
 )
-from jaxverify.cli._output import interrupted, run_with_outputs, write_json_atomic
+from jaxverify.cli._output import (
+    ProgressLine,
+    interrupted,
+    run_with_outputs,
+    write_json_atomic,
+)
 
 MAX_TRAJECTORY_STEPS = 1e13
 """Default of ``--max-trajectory-steps``: samples x varthetas x steps, plus the grid's."""
@@ -165,8 +170,8 @@ def _run(args) -> int:
         raise CLIError("--plot", "the figure needs matplotlib, which is not installed "
                                  "(pip install matplotlib)")
     with jax.enable_x64(True):
-        cert, net, check = read_certificate(args.certificate, args.weights,
-                                            trust=args.trust_certificate)
+        cert, net, check, _ = read_certificate(args.certificate, args.weights,
+                                               trust=args.trust_certificate)
         loop = loop_from_settings(cert.settings)
         _, _, varthetas = trigger_from_certificate(cert, loop)
         V = 1 if varthetas is None else len(varthetas)
@@ -175,7 +180,7 @@ def _run(args) -> int:
             report = validate_certificate(
                 cert, loop, net, key=jax.random.key(args.seed), samples=args.samples,
                 steps=args.steps, boundary_fraction=args.boundary_fraction, grid=args.grid,
-                falsify=args.falsify, chunk_size=args.chunk_size, progress=True,
+                falsify=args.falsify, chunk_size=args.chunk_size, progress=ProgressLine,
                 diagnose=args.diagnose)
         except ValidationInterrupted as exc:
             return _keep_interrupted(args, exc.report, check)

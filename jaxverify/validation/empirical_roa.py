@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 
 import numpy as np
 
 from jaxverify.validation.monte_carlo import MC_CHUNK_DEFAULT, _check_int, _summaries, check_alpha0
+from jaxverify._progress import progress_line
 from jaxverify.certificates.result import Ellipsoid
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.simulate import CONVERGE_TOL
@@ -55,7 +55,7 @@ class EmpiricalRoA:
 
 def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: int,
                   varthetas=None, converge_tol: float = CONVERGE_TOL,
-                  chunk_size: int | None = None, progress: bool = False) -> EmpiricalRoA:
+                  chunk_size: int | None = None, progress=False) -> EmpiricalRoA:
     """Converged fraction on a ``grid^n`` grid over ``box`` (``(n, 2)`` lower/upper bounds;
     default: ``ROA_BOX_SCALE`` times the ellipsoid's bounding box ``|x_i| <= sqrt((P1^-1)_ii)``).
 
@@ -89,21 +89,20 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
     conv = np.zeros(total, bool)
     inside = np.zeros(total, bool)
     n_chunks = math.ceil(total / chunk)
-    for c in range(n_chunks):
-        start, stop = c * chunk, min(total, (c + 1) * chunk)
-        sub = np.unravel_index(np.arange(start, stop), (grid,) * n)
-        pts = np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
-        summ = _summaries(loop, net, trigger, pts, steps, vts, chunk_size=chunk,
-                          progress=False, converge_tol=converge_tol)
-        ok = np.asarray(summ.converged)
-        conv[start:stop] = ok if vts is None else ok.all(axis=0)
-        inside[start:stop] = ell.contains(pts)
-        if progress:
-            sys.stderr.write(f"\rempirical_roa: chunk {c + 1}/{n_chunks}, {stop}/{total} grid "
-                             f"points, {time.perf_counter() - t0:.1f} s")
-            sys.stderr.flush()
-    if progress:
-        sys.stderr.write("\n")
+    line = progress_line(progress, "empirical_roa")
+    try:
+        for c in range(n_chunks):
+            start, stop = c * chunk, min(total, (c + 1) * chunk)
+            sub = np.unravel_index(np.arange(start, stop), (grid,) * n)
+            pts = np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
+            summ = _summaries(loop, net, trigger, pts, steps, vts, chunk_size=chunk,
+                              progress=False, converge_tol=converge_tol)
+            ok = np.asarray(summ.converged)
+            conv[start:stop] = ok if vts is None else ok.all(axis=0)
+            inside[start:stop] = ell.contains(pts)
+            line.update(f"chunk {c + 1}/{n_chunks}, {stop}/{total} grid points")
+    finally:
+        line.close()
     box_vol = float(np.prod(box[:, 1] - box[:, 0]))
     area = float(conv.mean()) * box_vol
     return EmpiricalRoA(

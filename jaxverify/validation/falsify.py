@@ -38,7 +38,6 @@ float64; only a confirmed violation is reported.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 
 import jax
@@ -46,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jaxverify._progress import progress_line
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.simulate import CONVERGE_TOL, rollout, rollout_many
 from jaxverify.validation.sampling import chol_factor, unit_ball
@@ -264,7 +264,7 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
             learning_rate: float = 0.05, p_bar=None, phi=None, steps: int = 400,
             varthetas=None, scores=None, max_counterexamples: int = 5,
             confirm_tol: float | None = None, resimulate_limit: int = 32,
-            progress: bool = False) -> FalsifierReport:
+            progress=False) -> FalsifierReport:
     """Maximise each violation score by Adam from many starts at once (see the module
     docstring for the parametrisation, the scores and the treatment of trigger decisions).
 
@@ -329,19 +329,19 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
     best_thetas = thetas
     lr = jnp.asarray(learning_rate, dtype)
     LinvT_j = jnp.asarray(LinvT, dtype)
-    for it in range(iterations + 1):  # the last pass only scores the final parameters
-        thetas_new, opt_state, best, best_thetas = _opt_step_jit(
-            thetas, opt_state, best, best_thetas, lr, vts, which, loop, net, trigger, ctx,
-            LinvT_j, steps=int(steps), kind=kind, names=names)
-        thetas = thetas_new if it < iterations else thetas
-        if progress and (it % 10 == 0 or it == iterations):
-            b = [float(np.max(np.asarray(best)[:, which_np == s])) for s in range(S)]
-            sys.stderr.write(f"\rfalsify: iteration {it}/{iterations}, best "
-                             + ", ".join(f"{nm} {v:.3g}" for nm, v in zip(names, b))
-                             + f", {time.perf_counter() - t0:.1f} s")
-            sys.stderr.flush()
-    if progress:
-        sys.stderr.write("\n")
+    line = progress_line(progress, "falsify")
+    try:
+        for it in range(iterations + 1):  # the last pass only scores the final parameters
+            thetas_new, opt_state, best, best_thetas = _opt_step_jit(
+                thetas, opt_state, best, best_thetas, lr, vts, which, loop, net, trigger, ctx,
+                LinvT_j, steps=int(steps), kind=kind, names=names)
+            thetas = thetas_new if it < iterations else thetas
+            if progress and (it % 10 == 0 or it == iterations):
+                b = [float(np.max(np.asarray(best)[:, which_np == s])) for s in range(S)]
+                line.update(f"iteration {it}/{iterations}, best "
+                            + ", ".join(f"{nm} {v:.3g}" for nm, v in zip(names, b)))
+    finally:
+        line.close()
 
     flat = np.asarray(best).reshape(-1)
     x0s = np.asarray(jax.vmap(lambda th: _theta_to_x0(th, LinvT_j))(

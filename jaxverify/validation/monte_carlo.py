@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxverify._progress import progress_line
 from jaxverify.errors import SettingError
 from jaxverify.simulate import CONVERGE_TOL, rollout, rollout_batch, trajectory_nbytes
 from jaxverify.triggers import DynamicEventTrigger, Periodic
@@ -343,7 +343,7 @@ def monte_carlo(loop, net, trigger, P1, *, key, samples: int, steps: int,
                 boundary_fraction: float = 0.2, varthetas=None, p_bar=None, phi=None,
                 u_max_assumed=None, converge_tol: float = CONVERGE_TOL,
                 diverge_bound: float = DIVERGE_BOUND, chunk_size: int | None = None,
-                progress: bool = False, n_worst: int = 3, n_trajectories: int = 8,
+                progress=False, n_worst: int = 3, n_trajectories: int = 8,
                 keep_runs: bool | None = None) -> MonteCarloReport:
     """Simulate ``samples`` initial states of the ellipsoid ``x^T P1 x <= 1`` (``xi(0) = 0``,
     ``alpha(0) = 0``) for ``steps`` steps and count failures.
@@ -374,7 +374,8 @@ def monte_carlo(loop, net, trigger, P1, *, key, samples: int, steps: int,
             the other runs that did not converge are counted as ``not_converged``.
         chunk_size: samples per chunk (None: ``min(samples, MC_CHUNK_DEFAULT)``), each chunk
             one :func:`~jaxverify.simulate.rollout_batch` call per vartheta.
-        progress: a progress line on stderr after each chunk.
+        progress: a progress line after each chunk (:mod:`jaxverify._progress`: True,
+            False or a callable ``progress(name) -> line``).
         n_worst: worst examples kept per check; n_trajectories: full rollouts kept for figures.
         keep_runs: keep the per-run arrays ``x0s``, ``flags`` and ``summary`` in the report
             (they grow with ``samples``); None: when ``samples <= KEEP_RUNS_MAX``.
@@ -422,6 +423,7 @@ def monte_carlo(loop, net, trigger, P1, *, key, samples: int, steps: int,
                        n_trajectories=n_trajectories,
                        pre_reason="no p_bar given" if p_bar is None else "no hidden layer")
 
+    line = progress_line(progress, "monte_carlo")
     try:
         for c in range(n_chunks):
             start, stop = c * chunk, min(samples, (c + 1) * chunk)
@@ -440,16 +442,11 @@ def monte_carlo(loop, net, trigger, P1, *, key, samples: int, steps: int,
                               tallies, {**state.picked, **{int(i): x0c[i - start]
                                                           for i in inside}},
                               state.parts + part)
-            if progress:
-                sys.stderr.write(f"\rmonte_carlo: chunk {c + 1}/{n_chunks}, {stop}/{samples} "
-                                 f"samples x {V} varthetas, {time.perf_counter() - t0:.1f} s")
-                sys.stderr.flush()
-        if progress:
-            sys.stderr.write("\n")
+            line.update(f"chunk {c + 1}/{n_chunks}, {stop}/{samples} samples x {V} varthetas")
+        line.close()
         return finish(state, resimulate=True)
     except KeyboardInterrupt:
-        if progress:
-            sys.stderr.write("\n")
+        line.close()
         if state.done == 0:
             raise
         raise MonteCarloInterrupted(finish(state, resimulate=False)) from None

@@ -51,8 +51,9 @@ def test_simulate_stc_and_periodic(tmp_path, capsys, paper_weights_dir):
     (["--x0", "0.1"], "--x0"),
     (["--x0", "a,b"], "--x0"),
     (["--steps", "0"], "--steps"),
-    (["--eps1", "1.5"], "--etc settings"),
-    (["--mu", "0.9", "--g", "2"], "--etc settings"),
+    (["--eps1", "1.5"], "--eps1: expected a finite number in [0, 1] (epsilon_1"),
+    (["--mu", "0.9", "--g", "2"], "--g: expected g > 0 with 1 - mu - 1/g >= 0 (Remark 1; used by "
+                                  "--scheme etc)"),
 ])
 def test_bad_input_is_one_line_naming_the_flag(argv, flag, capsys, paper_weights_dir):
     code, _, err = run(capsys, "--weights", str(paper_weights_dir), "--steps", "10", *argv)

@@ -4,6 +4,7 @@ work, atomic JSON, JSON lines appended under a lock, Ctrl-C kept as exit 130, an
 
 import fcntl
 import functools
+import io
 import json
 
 import jax
@@ -12,7 +13,12 @@ import pytest
 from jaxverify.certificates import CERTIFY
 from jaxverify.cli import EXIT_USAGE
 from jaxverify.cli._common import EXIT_INTERRUPTED, EXIT_NEGATIVE, CLIError
-from jaxverify.cli._output import JsonLinesSink, check_output_path, write_json_atomic
+from jaxverify.cli._output import (
+    JsonLinesSink,
+    ProgressLine,
+    check_output_path,
+    write_json_atomic,
+)
 from jaxverify.network import network_from_weights, save_weights
 from tests.cli.test_cli_validate import _stable_certificate
 from tests.helpers import lqr_weights, run_cli
@@ -130,8 +136,9 @@ def test_grid_refuses_a_json_lines_file_locked_by_another_writer(tmp_path, capsy
     assert js.read_text() == '{"row": 1}\n'
 
 
-def test_interrupt_after_the_first_grid_point_keeps_its_row(tmp_path, capsys, monkeypatch,
-                                                            flipped_weights):
+def _interrupt_the_second_certificate(monkeypatch) -> list:
+    """The periodic certificate raises KeyboardInterrupt at its second call; returns the list
+    of the delta_rho of every call."""
     real = CERTIFY["periodic"]
     calls = []
 
@@ -143,6 +150,12 @@ def test_interrupt_after_the_first_grid_point_keeps_its_row(tmp_path, capsys, mo
         return real(*args, **kwargs)
 
     monkeypatch.setitem(CERTIFY, "periodic", first_then_interrupt)
+    return calls
+
+
+def test_interrupt_after_the_first_grid_point_keeps_its_row(tmp_path, capsys, monkeypatch,
+                                                            flipped_weights):
+    calls = _interrupt_the_second_certificate(monkeypatch)
     js = tmp_path / "grid.jsonl"
     code, _, err = run_cli(capsys, "certify", *CERTIFY_FLIPPED, "--weights", flipped_weights,
                            "--grid", "delta_rho=0.2,0.3,0.4", "--json", str(js))
@@ -150,6 +163,35 @@ def test_interrupt_after_the_first_grid_point_keeps_its_row(tmp_path, capsys, mo
     assert _one_line(err, "interrupted") == f"interrupted: kept 1 completed points in {js}"
     rows = [json.loads(line) for line in js.read_text().splitlines()]
     assert [r["point"] for r in rows] == [{"delta_rho": 0.2}]
+
+
+def test_interrupt_after_the_first_search_point_keeps_the_earlier_rows(tmp_path, capsys,
+                                                                      monkeypatch,
+                                                                      flipped_weights):
+    """--search-delta-rho appends as --grid does: a Ctrl-C at its second evaluation keeps the
+    rows already in the file and the first evaluation's."""
+    calls = _interrupt_the_second_certificate(monkeypatch)
+    js = tmp_path / "search.jsonl"
+    js.write_text('{"earlier": 1}\n')
+    code, _, err = run_cli(capsys, "certify", *CERTIFY_FLIPPED, "--weights", flipped_weights,
+                           "--search-delta-rho", "0.2,0.4", "--json", str(js))
+    assert code == EXIT_INTERRUPTED and len(calls) == 2
+    assert _one_line(err, "interrupted") == f"interrupted: kept 1 completed points in {js}"
+    rows = [json.loads(line) for line in js.read_text().splitlines()]
+    assert rows[0] == {"earlier": 1} and len(rows) == 2
+    assert rows[1]["point"] == {"delta_rho": calls[0]}
+
+
+@pytest.mark.parametrize("argv, flag", [(("--grid", "delta_rh=0.1"), "--grid"),
+                                        (("--search-delta-rho", "0.4,0.1"), "--search-delta-rho")])
+def test_a_typo_in_a_sweep_leaves_the_json_lines_file_as_it_was(tmp_path, capsys, no_solve,
+                                                                argv, flag):
+    js = tmp_path / "rows.jsonl"
+    js.write_text('{"row": 1}\n{"row": 2}\n')
+    code, _, err = run_cli(capsys, "certify", *CERTIFY_FLIPPED, *argv, "--json", str(js))
+    assert code == EXIT_USAGE
+    _one_line(err, flag)
+    assert js.read_text() == '{"row": 1}\n{"row": 2}\n'
 
 
 def _interrupt(*args, **kwargs):
@@ -192,3 +234,103 @@ def test_validate_failed_exits_1(tmp_path, capsys, x64):
                            "--steps", "200", "--grid", "0", "--chunk-size", "100")
     assert code == EXIT_NEGATIVE
     assert any(line.startswith("FAILED: ") for line in out.splitlines())
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+class _Stream(io.StringIO):
+    def __init__(self, tty):
+        super().__init__()
+        self.tty = tty
+
+    def isatty(self):
+        return self.tty
+
+
+def test_progress_line_on_a_terminal_waits_then_rewrites_in_place():
+    clock, stream = _Clock(), _Stream(tty=True)
+    line = ProgressLine("monte_carlo", stream=stream, delay=2.0, clock=clock)
+    clock.t = 1.0
+    line.update("chunk 1/3")
+    line.close()
+    assert stream.getvalue() == ""  # quicker than the delay: nothing, not even a newline
+    clock.t = 2.5
+    line.update("chunk 2/3, long text")
+    clock.t = 3.0
+    line.update("chunk 3/3")
+    line.close()
+    first, second = "monte_carlo: chunk 2/3, long text, 2.5 s", "monte_carlo: chunk 3/3, 3.0 s"
+    assert stream.getvalue() == f"\r{first}\r{second.ljust(len(first))}\n"
+
+
+def test_progress_line_elsewhere_is_a_line_per_interval():
+    clock, stream = _Clock(), _Stream(tty=False)
+    with ProgressLine("simulate", stream=stream, delay=2.0, interval=10.0, clock=clock) as line:
+        for t in (1.0, 2.0, 5.0, 12.5):
+            clock.t = t
+            line.update(f"t={t:g}")
+    assert stream.getvalue() == "simulate: t=2, 2.0 s\nsimulate: t=12.5, 12.5 s\n"
+
+
+def test_progress_argument_false_true_or_a_callable(monkeypatch, capsys):
+    import jaxverify._progress as progress
+
+    monkeypatch.setattr(progress, "PROGRESS_DELAY_S", 0.0)
+    progress.progress_line(False, "quiet").update("x")
+    progress.progress_line(None, "quiet").close()
+    line = progress.progress_line(True, "loud")
+    assert isinstance(line, ProgressLine) and line.delay == 0.0
+    line.update("x")
+    assert capsys.readouterr().err.startswith("loud: x, ")
+    made = []
+    assert progress.progress_line(lambda name: made.append(name) or "line", "mine") == "line"
+    assert made == ["mine"]
+
+
+@pytest.mark.parametrize("delay, shown", [(0.0, True), (float("inf"), False)])
+def test_validate_shows_the_monte_carlo_progress_through_the_one_line(tmp_path, capsys, x64,
+                                                                     monkeypatch, delay, shown):
+    """validate hands its ProgressLine to the Monte-Carlo, which writes no line of its own:
+    with the delay 0 the line appears, with an infinite delay nothing does."""
+    import jaxverify._progress
+
+    monkeypatch.setattr(jaxverify._progress, "PROGRESS_DELAY_S", delay)
+    code, _, err = run_cli(capsys, "validate", "--certificate", str(_stable_certificate(tmp_path)),
+                           "--trust-certificate", "--samples", "200", "--steps", "50",
+                           "--grid", "0", "--chunk-size", "100")
+    assert code in (0, 1)
+    assert ("monte_carlo: chunk 1/2, 100/200 samples x 2 varthetas, " in err) == shown, err
+    assert ("monte_carlo" in err) == shown
+
+
+def test_save_figure_is_atomic(tmp_path, monkeypatch):
+    """A figure is written whole (the format from the suffix, not from the temporary name);
+    an error or a Ctrl-C while drawing leaves the earlier file and no temporary one."""
+    from matplotlib.figure import Figure
+
+    from jaxverify.plots import save_figure
+
+    fig = Figure()
+    fig.subplots().plot([0, 1], [1, 0])
+    png, svg = tmp_path / "f.png", tmp_path / "f.svg"
+    assert save_figure(fig, png) == png and save_figure(fig, svg) == svg
+    assert png.read_bytes().startswith(b"\x89PNG") and b"<svg" in svg.read_bytes()[:500]
+    before = png.read_bytes()
+    real = Figure.savefig
+
+    def cut_short(self, fname, **kwargs):
+        fname.write(before[:100])  # a truncated PNG, then the interrupt
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Figure, "savefig", cut_short)
+    with pytest.raises(KeyboardInterrupt):
+        save_figure(fig, png)
+    assert png.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.png", "f.svg"]
+    monkeypatch.setattr(Figure, "savefig", real)
