@@ -48,3 +48,15 @@ def test_sdp_solve_quick(paper_weights_dir):
     assert ours["cold"]["status"] == theirs["cold"]["status"]
     if ours["cold"]["status"] == "verified":
         assert ours["cold"]["objective"] == pytest.approx(theirs["cold"]["objective"], rel=1e-3)
+
+
+@pytest.mark.slow
+def test_training_quick(paper_weights_dir):
+    result = run_quick("training.py", "training_quick.json")
+    stages = result["pipeline"]["stages"]
+    assert set(stages) == {"expert_s", "imitate_s", "certified_s", "final_s"}
+    assert all(t > 0 for t in stages.values())
+    imitation, trained = result["pipeline"]["rows"]
+    assert trained["status"] == "verified" and trained["area"] > imitation["area"]
+    paper = result["paper_outer_steps"]
+    assert paper["warm_step_s_median"] > 0 and len(paper["areas"]) == 3

@@ -121,8 +121,10 @@ def test_the_checks_catch_a_cycle_and_a_lazy_import(tmp_path, monkeypatch):
 
 
 def test_the_layers_import_downwards_only():
-    """core -> sdp -> certificates -> validation -> cli: no module imports a later layer."""
-    order = ["jaxverify.sdp", "jaxverify.certificates", "jaxverify.validation", "jaxverify.cli"]
+    """core -> sdp -> certificates -> validation -> training -> cli: no module imports a later
+    layer."""
+    order = ["jaxverify.sdp", "jaxverify.certificates", "jaxverify.validation",
+             "jaxverify.training", "jaxverify.cli"]
 
     def layer(module):
         return next((i + 1 for i, p in enumerate(order)

@@ -43,7 +43,16 @@ def default_options(options: SolverOptions | None) -> SolverOptions:
 
 def check_real(name: str, value: Any, *, lo: float | None = None, hi: float | None = None,
                strict_lo: bool = False) -> float:
-    """``float(value)``, finite and in range, else :class:`SettingError` naming ``name``."""
+    """``float(value)``, finite and in range, else :class:`SettingError` naming ``name``.
+
+    A traced value (under ``jax.grad``: certified training differentiates the LMIs in eps1,
+    eps2) is returned as it is, unchecked, as the network model skips its concrete checks: a
+    traced problem is never a certificate's."""
+    if isinstance(value, jax.core.Tracer):
+        return value
+    if isinstance(value, (jax.Array, np.ndarray)) and value.shape == () \
+            and np.issubdtype(value.dtype, np.floating):
+        value = float(value)
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise SettingError(f"expected {name} a real number, got {value!r}")
     value = float(value)
@@ -108,7 +117,8 @@ class NetworkModel:
             more sector-bounded layer ``m_{l+1} = sat(W_{l+1} m_l)``, ``u = I m_{l+1}``.
         W1: first-layer weights (the region LMIs).
         rho, sigma: local sectors of every modelled neuron (hidden, then saturation).
-        p_bar: first-layer pre-activation bounds (``|W_{1,j} x| <= p_bar_j``).
+        p_bar: first-layer pre-activation bounds (``|W_{1,j} x| <= p_bar_j``); NumPy, or JAX
+            while ``delta_rho`` is traced.
         u_bound: bound on the applied ``|u_i|`` when the held state is in the region.
         saturation: ``"modelled"``, ``"ignored"`` or ``"none"`` (the network has no u_max).
         reasons: why these choices do not give a proof (empty when sound).
@@ -221,8 +231,10 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
                 preactivation_intervals=[[_facts(box.lower), _facts(box.upper)]
                                          for box in ns.intervals],
                 rho=_facts(rho), sigma=_facts(sigma))
-    return NetworkModel(weights, weights[0], rho, sigma, np.full(a1, float(delta_rho)), u_bound,
-                        mode, tuple(reasons), info)
+    p_bar = (jnp.full((a1,), delta_rho, dtype) if isinstance(delta_rho, jax.core.Tracer)
+             else np.full(a1, float(delta_rho)))  # traced: certified training's gradient
+    return NetworkModel(weights, weights[0], rho, sigma, p_bar, u_bound, mode, tuple(reasons),
+                        info)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -147,9 +147,12 @@ def validity_lmis(struct: Any, loop: Any, model: Any, *,
         The LMIs, the reasons (the intersample gap when it cannot be closed), and info.
     """
     W1 = jnp.asarray(model.W1, jnp.float64)
-    p_bar = np.broadcast_to(np.asarray(model.p_bar, np.float64), (W1.shape[0],))
-    if W1.shape != (struct.widths[0], struct.n) or not np.all(p_bar > 0):
-        region_lmis({"P": jnp.eye(struct.z)}, struct, W1, p_bar)  # raises the specific error
+    if is_concrete(model.p_bar):
+        p_bar = np.broadcast_to(np.asarray(model.p_bar, np.float64), (W1.shape[0],))
+        if W1.shape != (struct.widths[0], struct.n) or not np.all(p_bar > 0):
+            region_lmis({"P": jnp.eye(struct.z)}, struct, W1, p_bar)  # raises the specific error
+    else:  # traced (certified training): a traced problem is never a certificate's
+        p_bar = jnp.broadcast_to(model.p_bar, (W1.shape[0],))
     bound = EllipsoidBound(struct.psi)
     lmis = [LMI(f"region_{j + 1}", bound, False, ">=0", (W1[j:j + 1], p_bar[j]))
             for j in range(struct.widths[0])]

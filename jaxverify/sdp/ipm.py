@@ -78,7 +78,14 @@ class IPMOptions:
 @dataclasses.dataclass(frozen=True)
 class IPMResult:
     """Outcome: ``status`` in ``optimal``, ``feasible`` (see :class:`IPMOptions`),
-    ``infeasible``, ``max_iter``, ``stalled``; ``y`` the last (feasible, if any) iterate."""
+    ``infeasible``, ``max_iter``, ``stalled``; ``y`` the last (feasible, if any) iterate.
+
+    ``X`` (one ``(k, k)`` matrix per block of ``blocks_data``, in its order) and ``x`` (one
+    entry per row of ``h + G y >= 0``) are the dual iterate at the end, in the unscaled
+    problem's units: ``A^T(X) + G^T x ~ c`` and, at ``optimal``, ``<S, X> + s^T x ~ 0``. They
+    are the multipliers of the sensitivity ``dv/dtheta = -sum <X_b, dS_b/dtheta>`` of the
+    optimal value; at ``feasible`` the dual side had not converged and they are approximate
+    (``residuals[0]`` says how far ``A^T(X) + G^T x`` is from ``c``)."""
 
     status: str
     y: np.ndarray
@@ -88,6 +95,8 @@ class IPMResult:
     complementarity: float
     residuals: tuple[float, float]
     solve_s: float
+    X: tuple[np.ndarray, ...] = ()
+    x: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -182,18 +191,21 @@ def _make_group(f0s, As) -> _Group:
                   np.asarray(lams), eig_vars, eig_seg.reshape(-1))
 
 
-def _groups(blocks) -> list[_Group]:
-    """Blocks larger than SMALL_BLOCK one by one (pivot forms); smaller ones stacked by size."""
+def _groups(blocks) -> tuple[list[_Group], list[list[int]]]:
+    """Blocks larger than SMALL_BLOCK one by one (pivot forms); smaller ones stacked by size.
+    Also returns, per group, the indices of its blocks in ``blocks``."""
     by_size: dict[int, list] = {}
-    out = []
-    for f0, A in blocks:
+    out, index = [], []
+    for b, (f0, A) in enumerate(blocks):
         if f0.shape[0] > SMALL_BLOCK:
             out.append(_make_group([f0], [A]))
+            index.append([b])
         else:
-            by_size.setdefault(f0.shape[0], []).append((f0, A))
+            by_size.setdefault(f0.shape[0], []).append((b, f0, A))
     for items in by_size.values():
-        out.append(_make_group([f for f, _ in items], [a for _, a in items]))
-    return out
+        out.append(_make_group([f for _, f, _ in items], [a for _, _, a in items]))
+        index.append([b for b, _, _ in items])
+    return out, index
 
 
 def _eig_sum(T: jax.Array, seg: jax.Array, n: int) -> jax.Array:
@@ -324,11 +336,12 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
     c = np.asarray(c, dtype=np.float64)
     # Scale: each block by its largest coefficient, each variable by its column norm.
     col = np.zeros(c.size)
-    raw = []
+    raw, block_scale = [], []
     for f0, A in blocks_data:
         A = sp.csc_matrix(A, dtype=np.float64)
         s = 1.0 / max(1.0, np.max(np.abs(f0)), abs(A).max() if A.nnz else 0.0)
         raw.append((s * np.asarray(f0, np.float64), s * A))
+        block_scale.append(s)
         col += np.asarray(raw[-1][1].multiply(raw[-1][1]).sum(axis=0)).ravel()
     if G is not None and G.shape[0]:
         G = sp.csr_matrix(G, dtype=np.float64)
@@ -337,15 +350,16 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
         G, h = sp.diags(1.0 / row) @ G, np.asarray(h, np.float64) / row
         col += np.asarray(G.multiply(G).sum(axis=0)).ravel()
     else:
-        G, h = None, np.zeros(0)
+        G, h, row = None, np.zeros(0), np.zeros(0)
     dscale = 1.0 / np.sqrt(np.where(col > 0, col, 1.0))
     keep = _independent_columns([A for _, A in raw] + ([G] if G is not None else []), c, dscale)
     Dm = sp.diags(dscale).tocsc()[:, keep]
-    groups = _groups([(f0, A @ Dm) for f0, A in raw])
+    groups, group_index = _groups([(f0, A @ Dm) for f0, A in raw])
     G = None if G is None else sp.csr_matrix(G @ Dm)
     cs = (c * dscale)[keep]
     m = keep.size
-    cs = cs / max(1.0, float(np.max(np.abs(cs)))) if m else cs
+    c_scale = max(1.0, float(np.max(np.abs(cs)))) if m else 1.0
+    cs = cs / c_scale
     n_lp = 0 if G is None else G.shape[0]
     terms = [_terms(gr) for gr in groups]
     G_dense = np.zeros((0, m)) if G is None else G.toarray()
@@ -448,8 +462,15 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
         status = "infeasible"  # the ray was growing when the steps stalled
     y_out = np.zeros(c.size)
     y_out[keep] = y * dscale[keep]
+    # the scaled dual equation cs = sum_b (s_b A_b Dm)^T X_b + (G Dm / row)^T x, with
+    # cs = Dm^T c / c_scale, gives the unscaled multipliers c_scale s_b X_b and c_scale x / row
+    X_out: list = [None] * len(raw)
+    for idx, X in zip(group_index, Xs):
+        for t, b in enumerate(idx):
+            X_out[b] = c_scale * block_scale[b] * np.array(X[t])
     return IPMResult(status, y_out, it, float(c @ y_out), float(rel_gap), float(compl),
-                     (float(rel_p), float(rel_d)), time.perf_counter() - t0)
+                     (float(rel_p), float(rel_d)), time.perf_counter() - t0, tuple(X_out),
+                     c_scale * x / row if n_lp else np.zeros(0))
 
 
 def from_compiled(compiled, eps: float, nonstrict_eps: float):
@@ -483,3 +504,21 @@ def from_compiled(compiled, eps: float, nonstrict_eps: float):
     if not g_rows:
         return c, blocks, None, None
     return c, blocks, sp.vstack(g_rows).tocsr(), np.concatenate([np.ravel(r) for r in h_rows])
+
+
+def lmi_duals(compiled, X: tuple[np.ndarray, ...], x: np.ndarray) -> list[np.ndarray]:
+    """The multiplier (``k x k``, positive semidefinite) of each LMI of ``compiled``, from the
+    dual blocks ``X`` and rows ``x`` of the problem :func:`from_compiled` built, in its order
+    (LMIs of size > 1 are its first blocks, 1 x 1 LMIs its first rows). With ``S`` the block of
+    an LMI (``-F - margin I`` for ``F <= 0``, ``F - margin I`` for ``F >= 0``) and ``Lambda`` its
+    multiplier, the Lagrangian is ``c^T y - sum <Lambda, S>``."""
+    out, b, r = [], 0, 0
+    for lmi in compiled.lmis:
+        if lmi.f0.shape[0] == 1:
+            out.append(np.array([[x[r]]]))
+            r += 1
+        else:
+            out.append(0.5 * (X[b] + X[b].T))
+            b += 1
+    return out
+

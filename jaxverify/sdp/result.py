@@ -70,6 +70,12 @@ class SolveResult:
         message: Why the status is not verified (empty when verified).
         hint: What to try next (empty when verified).
         failed: The constraints that failed the check.
+        duals: The multiplier of each LMI by name (``k x k``, positive semidefinite), when the
+            solver returned them: with ``S`` the constraint's block (``-F - margin I`` for
+            ``F <= 0``, ``F - margin I`` for ``F >= 0``) the Lagrangian is
+            ``c^T d - sum <duals[name], S>``, so the optimal value moves with a parameter
+            theta of the LMIs as ``sum_F<=0 <Lambda, dF/dtheta> - sum_F>=0 <Lambda, dF/dtheta>``
+            (envelope theorem; :mod:`jaxverify.training.sensitivity`). Empty when none.
     """
 
     status: Status
@@ -83,6 +89,7 @@ class SolveResult:
     message: str = ""
     hint: str = ""
     failed: tuple[str, ...] = ()
+    duals: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def verified(self) -> bool:

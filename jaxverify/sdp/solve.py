@@ -51,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxverify.errors import SettingError, SolverError
-from jaxverify.sdp.ipm import IPMOptions, from_compiled, solve_lmi
+from jaxverify.sdp.ipm import IPMOptions, from_compiled, lmi_duals, solve_lmi
 from jaxverify.sdp.compile import LMI, CompiledProblem, compile_problem, jitted
 from jaxverify.sdp.result import PointCheck, SolveResult, Status
 from jaxverify.sdp.variables import Vars, VariableSpec
@@ -236,6 +236,8 @@ def _run_ipm(compiled: CompiledProblem, options: SolverOptions):
     info = {"iterations": res.iterations, "solve_time": res.solve_s, "ipm_status": res.status,
             "relative_gap": res.gap, "complementarity": res.complementarity,
             "residuals": list(res.residuals)}
+    duals = (dict(zip((c.lmi.name for c in compiled.lmis), lmi_duals(compiled, res.X, res.x)))
+             if res.status in ("optimal", "feasible") else {})
     status = {"optimal": "optimal", "feasible": "optimal_inaccurate",
               "infeasible": "infeasible"}.get(res.status)  # cvxpy's status names
     if status is None:
@@ -244,7 +246,7 @@ def _run_ipm(compiled: CompiledProblem, options: SolverOptions):
             f"point (relative LMI residual {res.residuals[1]:.2g}): the problem is probably "
             f"infeasible at these margins, or at the edge of feasibility; a second opinion: "
             f"SolverOptions(solver='CLARABEL') / --solver CLARABEL (minutes at the paper's size)")
-    return status, (None if status == "infeasible" else res.y), info
+    return status, (None if status == "infeasible" else res.y), info, duals
 
 
 def _run_cvxpy(compiled: CompiledProblem, name: str, options: SolverOptions):
@@ -258,7 +260,13 @@ def _run_cvxpy(compiled: CompiledProblem, name: str, options: SolverOptions):
     stats = problem.solver_stats
     info = {"iterations": getattr(stats, "num_iters", None),
             "solve_time": getattr(stats, "solve_time", None)}
-    return problem.status, d.value, info
+    duals = {}  # build_cvxpy puts one constraint per LMI first, in order
+    for c, con in zip(compiled.lmis, problem.constraints):
+        value = con.dual_value
+        if value is not None:
+            value = np.asarray(value, np.float64).reshape(c.f0.shape)
+            duals[c.lmi.name] = 0.5 * (value + value.T)
+    return problem.status, d.value, info, duals
 
 
 def solve(spec: VariableSpec, lmis: Sequence[LMI],
@@ -284,11 +292,11 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
     t0 = time.perf_counter()
     compiled = compile_problem(spec, lmis, objective)
     t1 = time.perf_counter()
-    errors, used, cvx, point, info = [], None, None, None, {}
+    errors, used, cvx, point, info, duals = [], None, None, None, {}, {}
     for name in (n for n in (options.solver, options.fallback) if n is not None):
         try:
-            cvx, point, info = (_run_ipm(compiled, options) if name == "IPM"
-                                else _run_cvxpy(compiled, name, options))
+            cvx, point, info, duals = (_run_ipm(compiled, options) if name == "IPM"
+                                       else _run_cvxpy(compiled, name, options))
             used = name
             break
         except _SolverFailed as exc:
@@ -324,4 +332,4 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
         message = f"{used} reports {cvx}, but the float64 check fails: " + "; ".join(check.failed)
         hint = _HINT_CHECK
     return SolveResult(status, x, variables, check.lmi_max_eig, check.variable_margins, obj,
-                       info, timings, message, hint, check.failed)
+                       info, timings, message, hint, check.failed, duals)

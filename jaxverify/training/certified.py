@@ -1,0 +1,347 @@
+"""Certified training: alternate one SDP solve and one gradient step on the network weights and
+the trigger's ``eps1, eps2`` (issue 12; DESIGN.md, "one JAX definition of each LMI").
+
+Loss at step k::
+
+    L(theta) = w_k * MSE(theta) / MSE_0 + lam * v(theta)      (mse_budget set, the default)
+    L(theta) = MSE(theta) + lam * v(theta)                    (mse_budget None)
+
+with ``v`` the certificate term: ``log det P_1`` of the event-triggered certificate (Theorem 1,
+sound profile) when one exists at ``theta`` (smaller is a larger ellipse: area
+``pi / sqrt(det P_1)``), and ``lam_infeasible * t*`` of phase 1 when none does. With an MSE
+budget ``b`` the imitation error is a constraint ``MSE <= B = max(b MSE_0, mse_floor)``
+(``MSE_0`` at the start) held by dual ascent on its weight,
+``w_{k+1} = max(0, w_k + (MSE_k - B) / MSE_0')`` with ``MSE_0' = B / b``: the certificate grows
+along directions that cost little imitation. The floor matters when the imitation is all but
+exact (MSE ~1e-6 on the pendulum's MPC data): one Adam step alone moves the MSE further. The gradient of
+``v`` comes from the duals (:mod:`jaxverify.training.sensitivity`). ``log det`` is concave in
+``P_1``; as in :mod:`jaxverify.certificates.objectives` each solve minimises the tangent
+``trace(W P_1)`` with ``W`` the inverse of the last certified ``P_1`` (majorization-minimization
+carried across steps), whose envelope gradient is that of ``log det P_1`` when ``W = P_1^-1``.
+
+An SDP failure (no point from the solve nor from phase 1) is logged, the parameters return to
+the last certified ones and the learning rate is halved (``retry_shrink``), at most
+``max_retries`` times in a row. A training-time value is never a certificate: the caller
+certifies the final weights from scratch (:func:`jaxverify.certificates.certify_event_triggered`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from jaxverify.certificates.event_triggered import build_event_triggered
+from jaxverify.certificates.objectives import minimise_weighted_trace
+from jaxverify.certificates.problem import check_real
+from jaxverify.errors import SettingError, SolverError
+from jaxverify.network import Network, network_from_weights
+from jaxverify.sdp.solve import SolverOptions
+from jaxverify.systems import Loop, pendulum
+from jaxverify.training.sensitivity import gradient_function, phase1, sensitivity
+
+TERMS = ("logdet", "trace")
+
+
+@dataclasses.dataclass(frozen=True)
+class CertificateSettings:
+    """The certificate training aims at and the final one is computed with (event-triggered,
+    Theorem 1, sound profile; the paper's Section 5 values by default).
+
+    Attributes:
+        delta_rho: first-layer pre-activation radius (``p_bar`` of every neuron).
+        vartheta_min, vartheta_max: range of check intervals.
+        eps1, eps2, mu, g: the dynamic trigger's parameters (initial values for eps1, eps2 when
+            they are trained).
+        xi_ratio: ``Xi_1 >= xi_ratio Xi_2`` (None: free; the trigger then fires at every check).
+        phi: the range ``|x_1| <= phi`` of the plant's IQC.
+        with_sector: stack the pointwise sector IQC on the off-by-one IQC.
+    """
+
+    delta_rho: float = 0.1
+    vartheta_min: int = 1
+    vartheta_max: int = 5
+    eps1: float = 0.003
+    eps2: float = 0.002
+    mu: float = 0.05
+    g: float = 500.0
+    xi_ratio: float | None = 0.1
+    phi: float = 0.73
+    with_sector: bool = True
+
+    def loop(self) -> Loop:
+        """The pendulum loop with the sound off-by-one filter."""
+        return pendulum(phi=self.phi, profile="sound", with_sector=self.with_sector)
+
+    def build(self, loop: Loop, net: Network, eps1: Any = None, eps2: Any = None,
+              delta_rho: Any = None):
+        """The sound event-triggered :class:`~jaxverify.certificates.problem.Problem` (traceable
+        in the weights of ``net`` and in ``eps1, eps2, delta_rho``; None: this setting's)."""
+        return build_event_triggered(
+            loop, net, delta_rho=self.delta_rho if delta_rho is None else delta_rho,
+            vartheta_min=self.vartheta_min,
+            vartheta_max=self.vartheta_max, eps1=self.eps1 if eps1 is None else eps1,
+            eps2=self.eps2 if eps2 is None else eps2, mu=self.mu, g=self.g, profile="sound",
+            xi_ratio=self.xi_ratio)
+
+
+@dataclasses.dataclass(frozen=True)
+class CertifiedSettings:
+    """Settings of :func:`certified_training`.
+
+    Attributes:
+        steps: outer steps (one SDP solve each, two when phase 1 is needed).
+        lam: weight of the certificate term (``log det P_1`` or ``trace P_1``).
+        lam_infeasible: weight of phase 1's ``t*`` when no certificate exists.
+        mse_budget: hold ``MSE <= max(mse_budget * MSE_0, mse_floor)`` by dual ascent (module
+            docstring); None for the fixed loss ``MSE + lam v``.
+        mse_floor: the smallest budget (1e-4: an RMS change of 0.01 in u, 1.4 % of the
+            pendulum's u_max).
+        learning_rate: Adam's step size on the weights.
+        settings_learning_rate: Adam's step size on ``log eps`` and ``log delta_rho``.
+        term: ``"logdet"`` (the area) or ``"trace"``.
+        train_eps: also train eps1, eps2 (as ``log eps``).
+        train_delta_rho: also train the region radius delta_rho (as ``log delta_rho``): the
+            ellipse's bound ``|W_1j x| <= delta_rho`` against the sectors' looseness.
+        retry_shrink: learning-rate factor after an SDP failure.
+        max_retries: consecutive failures before giving up.
+    """
+
+    steps: int = 40
+    lam: float = 0.05
+    lam_infeasible: float = 10.0
+    mse_budget: float | None = 1.5
+    mse_floor: float = 1e-4
+    learning_rate: float = 3e-3
+    settings_learning_rate: float = 0.03
+    term: str = "logdet"
+    train_eps: bool = True
+    train_delta_rho: bool = True
+    retry_shrink: float = 0.5
+    max_retries: int = 4
+
+    def __post_init__(self) -> None:
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
+            raise SettingError(f"expected steps an int >= 0, got {self.steps!r}")
+        check_real("lam", self.lam, lo=0.0)
+        check_real("lam_infeasible", self.lam_infeasible, lo=0.0)
+        if self.mse_budget is not None:
+            check_real("mse_budget", self.mse_budget, lo=1.0)
+        check_real("mse_floor", self.mse_floor, lo=0.0)
+        check_real("learning_rate", self.learning_rate, lo=0.0, strict_lo=True)
+        check_real("settings_learning_rate", self.settings_learning_rate, lo=0.0)
+        check_real("retry_shrink", self.retry_shrink, lo=0.0, hi=1.0, strict_lo=True)
+        if self.term not in TERMS:
+            raise SettingError(f"expected term in {TERMS}, got {self.term!r}")
+        if isinstance(self.max_retries, bool) or not isinstance(self.max_retries, int) \
+                or self.max_retries < 0:
+            raise SettingError(f"expected max_retries an int >= 0, got {self.max_retries!r}")
+
+
+class TrainState(NamedTuple):
+    """Everything a resumed run needs (a pytree of arrays and numbers; checkpointed by the CLI).
+
+    Attributes:
+        step: outer steps done.
+        theta: ``{"weights": [W_1, ...], "log_eps": (2,), "log_delta_rho": ()}`` (float64).
+        opt_state: Adam's state.
+        lr_scale: the learning rate's factor (halved after each SDP failure).
+        p1_weight: ``W`` of the tangent ``trace(W P_1)`` (the last certified ``P_1^-1``).
+        certified: the last parameters with a verified training-time certificate (or the
+            start's).
+        failures: consecutive SDP failures.
+        solves: SDP solves so far.
+        mse_weight: ``w_k`` of the MSE budget (1 at the start).
+        mse_reference: ``MSE_0`` (NaN before the first step).
+    """
+
+    step: int
+    theta: dict
+    opt_state: Any
+    lr_scale: float
+    p1_weight: np.ndarray
+    certified: dict
+    failures: int
+    solves: int
+    mse_weight: float = 1.0
+    mse_reference: float = math.nan
+
+
+def initial_state(net: Network, cert: CertificateSettings,
+                  settings: CertifiedSettings) -> TrainState:
+    """The state before the first step, from ``net``'s weights and ``cert``'s eps."""
+    with jax.enable_x64(True):
+        theta = {"weights": [jnp.asarray(w, jnp.float64) for w in net.weights],
+                 "log_eps": jnp.log(jnp.asarray([cert.eps1, cert.eps2], jnp.float64)),
+                 "log_delta_rho": jnp.log(jnp.asarray(cert.delta_rho, jnp.float64))}
+        opt_state = optax.scale_by_adam().init(theta)
+    n = net.n
+    return TrainState(0, theta, opt_state, 1.0, np.eye(n), theta, 0, 0, 1.0, math.nan)
+
+
+def trained_settings(theta: dict, cert: CertificateSettings,
+                     settings: CertifiedSettings) -> CertificateSettings:
+    """``cert`` with the trained eps1, eps2 and delta_rho of ``theta`` (those trained)."""
+    out = cert
+    if settings.train_eps:
+        e = np.exp(np.asarray(theta["log_eps"], np.float64))
+        out = dataclasses.replace(out, eps1=float(e[0]), eps2=float(e[1]))
+    if settings.train_delta_rho:
+        out = dataclasses.replace(out, delta_rho=float(np.exp(np.asarray(theta["log_delta_rho"],
+                                                                         np.float64))))
+    return out
+
+
+def network_of(theta: dict, like: Network) -> Network:
+    """The :class:`Network` of the parameters, with ``like``'s activation and ``u_max``."""
+    return network_from_weights([np.asarray(w, np.float64) for w in theta["weights"]],
+                                activation=like.activation, u_max=like.u_max)
+
+
+def mse_budget(reference: float, settings: CertifiedSettings) -> float | None:
+    """The MSE the training holds, ``max(mse_budget * MSE_0, mse_floor)`` (None: no budget)."""
+    if settings.mse_budget is None:
+        return None
+    return max(settings.mse_budget * reference, settings.mse_floor)
+
+
+def mse_scale(reference: float, settings: CertifiedSettings) -> float:
+    """``MSE_0' = budget / mse_budget``, the MSE's unit in the loss."""
+    return max(mse_budget(reference, settings) / settings.mse_budget, 1e-12)
+
+
+def _area(P1: np.ndarray) -> float:
+    det = float(np.linalg.det(P1))
+    return math.pi / math.sqrt(det) if det > 0 and P1.shape == (2, 2) else math.nan
+
+
+def certified_training(
+    net: Network, mse: Callable[[list], jax.Array], cert: CertificateSettings,
+    settings: CertifiedSettings, *, options: SolverOptions | None = None,
+    state: TrainState | None = None,
+    on_step: Callable[[TrainState, dict], None] | None = None,
+) -> TrainState:
+    """Runs ``settings.steps - state.step`` outer steps (module docstring).
+
+    Args:
+        net: the start network (activation, ``u_max`` and the initial weights).
+        mse: ``weights -> imitation MSE``, differentiable with ``jax.grad`` (float64 inputs).
+        cert: the certificate's settings.
+        settings: the training's settings.
+        options: solver options (default ``SolverOptions()``).
+        state: a state to resume from (:func:`initial_state` when None).
+        on_step: called after every step with the new state and the step's record (JSON-able:
+            mse, term, status, area, eps, times); the CLI logs and checkpoints there.
+
+    Returns:
+        The final state; the best weights are the caller's choice (the records).
+
+    Raises:
+        SolverError: ``max_retries`` consecutive SDP failures.
+    """
+    options = SolverOptions() if options is None else options
+    loop = cert.loop()
+    state = initial_state(net, cert, settings) if state is None else state
+    optimizer = optax.scale_by_adam()
+
+    def build(theta):
+        eps = jnp.exp(theta["log_eps"]) if settings.train_eps else (None, None)
+        rho = jnp.exp(theta["log_delta_rho"]) if settings.train_delta_rho else None
+        trial = network_from_weights(theta["weights"], activation=net.activation,
+                                     u_max=net.u_max)
+        return cert.build(loop, trial, eps[0], eps[1], rho)
+
+    grad_objective = gradient_function(build)
+    grad_phase1 = gradient_function(build, phase="phase1")
+    with jax.enable_x64(True):
+        mse_grad = jax.jit(jax.value_and_grad(lambda th: mse(th["weights"])))
+        while state.step < settings.steps:
+            state, record = _step(state, build, grad_objective, grad_phase1, mse_grad,
+                                  optimizer, cert, settings, options)
+            if on_step is not None:
+                on_step(state, record)
+    return state
+
+
+def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optimizer,
+          cert: CertificateSettings, settings: CertifiedSettings,
+          options: SolverOptions) -> tuple[TrainState, dict]:
+    t0 = time.perf_counter()
+    theta = state.theta
+    concrete = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), theta)
+    problem = build(concrete)
+    weight = state.p1_weight / np.trace(state.p1_weight) * problem.n  # trace(W P_1) ~ n
+    result = minimise_weighted_trace(problem, options, weight if settings.term == "logdet"
+                                     else None)
+    solves = state.solves + 1 + len(result.solver.get("backoff", [])[1:])
+    record = {"step": state.step + 1, "status": result.status.value}
+    t1 = time.perf_counter()
+    sens, scale = None, settings.lam
+    if result.verified and result.duals:
+        sens = sensitivity(result, grad_objective, concrete, "objective")
+        P1 = np.asarray(result.variables["P"], np.float64)[:problem.n, :problem.n]
+        record.update(phase="objective", area=_area(P1), trace_P1=float(np.trace(P1)),
+                      logdet_P1=float(np.linalg.slogdet(P1)[1]))
+        term = record["logdet_P1"] if settings.term == "logdet" else record["trace_P1"]
+        # the tangent's value is trace(W P1); its gradient is that of log det P1 at W = P1^-1
+        inv = np.linalg.inv(P1)
+        next_weight, certified = 0.5 * (inv + inv.T), theta
+    else:
+        relaxed = phase1(problem, options)
+        solves += 1
+        if relaxed.verified and relaxed.duals:
+            sens = sensitivity(relaxed, grad_phase1, concrete, "phase1")
+            term, scale = sens.value, settings.lam_infeasible
+            record.update(phase="phase1", t_phase1=sens.value, area=None)
+        next_weight, certified = state.p1_weight, state.certified
+    t2 = time.perf_counter()  # t1 .. t2: the dual gradient (and phase 1 when needed)
+    if sens is None:  # no point at all: back to the last certified parameters, smaller steps
+        failures = state.failures + 1
+        record.update(phase="failed", area=None, message=result.message,
+                      lr_scale=state.lr_scale * settings.retry_shrink)
+        if failures > settings.max_retries:
+            raise SolverError(f"the SDP failed {failures} times in a row during certified "
+                              f"training (last: {result.message}); the last certified "
+                              f"parameters are in the checkpoint")
+        new = state._replace(theta=state.certified, lr_scale=state.lr_scale
+                             * settings.retry_shrink, failures=failures, solves=solves)
+        record.update(step_s=time.perf_counter() - t0)
+        return new, record
+    mse_value, mse_grads = mse_grad(theta)
+    mse_value = float(mse_value)
+    reference = mse_value if math.isnan(float(state.mse_reference)) else float(state.mse_reference)
+    weight = float(state.mse_weight)
+    if settings.mse_budget is None:
+        factor, next_mse_weight = 1.0, weight
+    else:
+        scale_mse = mse_scale(reference, settings)  # MSE_0': the budget is b * MSE_0'
+        factor = weight / scale_mse
+        next_mse_weight = max(0.0, weight + mse_value / scale_mse - settings.mse_budget)
+    grads = jax.tree_util.tree_map(lambda a, b: factor * a + scale * jnp.asarray(b), mse_grads,
+                                   sens.grad)
+    for key, trained in (("log_eps", settings.train_eps),
+                         ("log_delta_rho", settings.train_delta_rho)):
+        if not trained:
+            grads = {**grads, key: jnp.zeros_like(theta[key])}
+    updates, opt_state = optimizer.update(grads, state.opt_state, theta)
+    rates = {"weights": [settings.learning_rate] * len(theta["weights"]),
+             "log_eps": settings.settings_learning_rate,
+             "log_delta_rho": settings.settings_learning_rate}
+    theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
+                                   rates)
+    at = trained_settings(state.theta, cert, settings)
+    record.update(mse=mse_value, mse_weight=weight, term=float(term),
+                  loss=factor * mse_value + scale * term,
+                  eps1=at.eps1, eps2=at.eps2, delta_rho=at.delta_rho, exact_duals=sens.exact, dual_residual=sens.dual_residual,
+                  solve_s=t1 - t0, sensitivity_s=t2 - t1, step_s=time.perf_counter() - t0,
+                  solves=solves, lr_scale=state.lr_scale)
+    new = TrainState(state.step + 1, theta, opt_state, state.lr_scale, next_weight, certified,
+                     0, solves, next_mse_weight, reference)
+    return new, record

@@ -1,0 +1,135 @@
+"""Trigger co-design: transmissions measured by batched rollouts, certified area from a fresh
+certificate, and the Pareto front of the two over an outer sweep of the trigger's settings
+(issue 12, item 4).
+
+The transmissions do not reach the certificate's gradient (they count discrete events), so the
+trade-off is an outer sweep: for each ``(eps scale, xi_ratio)`` the final weights are certified
+from scratch (:func:`certify`) and the certificate's own trigger is simulated from states inside
+and on the boundary of its ellipse, at every check interval of its range.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+
+import jax
+import numpy as np
+
+from jaxverify.certificates.event_triggered import certify_event_triggered
+from jaxverify.certificates.result import Certificate
+from jaxverify.certificates.schemes import trigger_from_certificate
+from jaxverify.certificates.search import RoASearch, largest_certified_roa
+from jaxverify.errors import SettingError
+from jaxverify.network import Network
+from jaxverify.sdp.solve import SolverOptions
+from jaxverify.simulate import rollout_batch
+from jaxverify.training.certified import CertificateSettings
+from jaxverify.validation.sampling import chol_factor, unit_ball
+
+TRANSMISSION_STEPS = 2000
+"""Steps of each rollout that counts transmissions (the issue's "per 2000 steps")."""
+
+
+def certify(net: Network, cert: CertificateSettings, *, objective: str = "logdet",
+            options: SolverOptions | None = None, weights_path=None) -> Certificate:
+    """The sound event-triggered certificate of ``net`` from scratch (nothing carried over from
+    training): Theorem 1 with ``cert``'s settings, float64-checked as every certificate;
+    ``weights_path`` is recorded for ``jaxverify validate`` / ``check``."""
+    with jax.enable_x64(True):
+        return certify_event_triggered(
+            cert.loop(), net, delta_rho=cert.delta_rho, vartheta_min=cert.vartheta_min,
+            vartheta_max=cert.vartheta_max, eps1=cert.eps1, eps2=cert.eps2, mu=cert.mu,
+            g=cert.g, profile="sound", objective=objective, options=options,
+            xi_ratio=cert.xi_ratio, weights_path=weights_path)
+
+
+def search_delta_rho(net: Network, cert: CertificateSettings, *, lo: float = 0.01,
+                     hi: float = 2.0, tol: float = 0.01, max_evals: int = 12,
+                     options: SolverOptions | None = None) -> tuple[CertificateSettings,
+                                                                    RoASearch]:
+    """``cert`` with the delta_rho of the largest trace-objective certificate of ``net`` in
+    ``[lo, hi]`` (:func:`~jaxverify.certificates.largest_certified_roa`), and the search; ``cert``
+    unchanged when no point verifies. Certified training starts there: the area is mostly set
+    by delta_rho against the size of ``W_1`` (DESIGN.md, the paper's example), and a gradient
+    step moves ``log delta_rho`` by about the learning rate only."""
+    search = largest_certified_roa(
+        lambda r: certify(net, dataclasses.replace(cert, delta_rho=r), objective="trace",
+                          options=options), lo, hi, tol=tol, max_evals=max_evals)
+    if search.best is None:
+        return cert, search
+    return dataclasses.replace(cert, delta_rho=float(search.best.settings["delta_rho"])), search
+
+
+def transmissions(cert: Certificate, net: Network, *, key, states: int = 64,
+                  boundary_fraction: float = 0.5, steps: int = TRANSMISSION_STEPS) -> dict:
+    """Mean transmissions of the certificate's trigger over ``steps`` steps, from ``states``
+    initial states in its ellipse (``boundary_fraction`` of them on the boundary), at every check
+    interval of its range; also as a fraction of the checks (``ceil(steps / vartheta)`` per run).
+
+    Raises:
+        SettingError: ``cert`` is not a verified event-triggered certificate.
+    """
+    if not cert.verified or cert.scheme != "event_triggered":
+        raise SettingError(f"expected a verified event-triggered certificate, got "
+                           f"{cert.scheme} {cert.status.value}")
+    loop = CertificateSettings(phi=cert.settings["phi"]).loop()
+    _, trigger, varthetas = trigger_from_certificate(cert, loop)
+    P1 = np.asarray(cert.variables["P"], np.float64)[:loop.n, :loop.n]
+    x0s = unit_ball(key, loop.n, states, boundary_fraction) @ chol_factor(P1).T
+    with jax.enable_x64(True):
+        out = rollout_batch(loop, net, trigger, x0s, steps, varthetas=varthetas)
+    sent = np.asarray(out.transmissions, np.float64)  # (V, N)
+    checks = np.array([math.ceil(steps / v) for v in varthetas], np.float64)[:, None]
+    return {"mean": float(sent.mean()), "fraction_of_checks": float((sent / checks).mean()),
+            "per_vartheta": {int(v): float(m) for v, m in zip(varthetas, sent.mean(axis=1))},
+            "converged": float(np.asarray(out.converged).mean()), "steps": int(steps),
+            "states": int(states)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ParetoPoint:
+    """One trigger setting of the sweep: its settings, area and transmissions (None when the
+    certificate failed; then ``status`` says why)."""
+
+    eps1: float
+    eps2: float
+    xi_ratio: float | None
+    status: str
+    area: float | None
+    transmissions: float | None
+    fraction_of_checks: float | None
+
+
+def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequence[float],
+                 xi_ratios: Sequence[float | None], key, states: int = 64,
+                 options: SolverOptions | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> list[ParetoPoint]:
+    """Every ``(eps scale, xi_ratio)``: ``eps1, eps2`` of ``cert`` times the scale (capped at
+    1), certified from scratch and simulated (:func:`transmissions`)."""
+    rows, total = [], len(eps_scales) * len(xi_ratios)
+    for i, (scale, ratio) in enumerate((s, r) for s in eps_scales for r in xi_ratios):
+        setting = dataclasses.replace(cert, eps1=min(1.0, cert.eps1 * scale),
+                                      eps2=min(1.0, cert.eps2 * scale), xi_ratio=ratio)
+        c = certify(net, setting, objective="trace", options=options)
+        if c.verified:
+            t = transmissions(c, net, key=jax.random.fold_in(key, i), states=states)
+            rows.append(ParetoPoint(setting.eps1, setting.eps2, ratio, c.status.value,
+                                    c.ellipsoid.area, t["mean"], t["fraction_of_checks"]))
+        else:
+            rows.append(ParetoPoint(setting.eps1, setting.eps2, ratio, c.status.value, None,
+                                    None, None))
+        if progress is not None:
+            progress(i + 1, total)
+    return rows
+
+
+def pareto_front(points: Sequence[ParetoPoint]) -> list[ParetoPoint]:
+    """The points no other point beats in both area (larger) and transmissions (fewer), by
+    increasing transmissions."""
+    ok = [p for p in points if p.area is not None]
+    front = [p for p in ok if not any(
+        (q.area >= p.area and q.transmissions <= p.transmissions)
+        and (q.area > p.area or q.transmissions < p.transmissions) for q in ok)]
+    return sorted(front, key=lambda p: p.transmissions)

@@ -1,0 +1,110 @@
+"""``jaxverify train --quick`` end to end (issue 12): the certified area grows over the
+imitation-only network's, the final certificate (computed anew) verifies, passes ``jaxverify
+check`` and survives a small validation; Ctrl-C keeps the checkpoint and ``--resume`` continues;
+bad input is one line naming the flag."""
+
+import json
+import shutil
+
+import pytest
+
+import jaxverify.training.certified as certified_module
+from tests.helpers import run_cli
+
+QUICK_STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """One quick run shared by the tests (about a minute)."""
+    from jaxverify.cli import main
+
+    out = tmp_path_factory.mktemp("train") / "quick"
+    code = main(["train", "--quick", "--out", str(out)])
+    return code, out
+
+
+def _lines(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_quick_training_grows_the_certified_area(quick_run, capsys):
+    code, out = quick_run
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    imitation, trained = summary["rows"]
+    assert imitation["status"] == "verified" and trained["status"] == "verified"
+    assert trained["sound"] is True and trained["validation"] == "survived"
+    assert trained["area"] > imitation["area"]
+    assert len(_lines(out / "log.jsonl")) == QUICK_STEPS
+    for name in ("dataset.npz", "dataset.json", "imitation/W1.csv", "weights/W1.csv",
+                 "weights.npz", "certificate.json", "certificate_imitation.json",
+                 "validation.json", "pareto.json", "training.png", "ellipses.png", "pareto.png",
+                 "checkpoint.msgpack", "best.npz"):
+        assert (out / name).exists(), name
+    code, text, _ = run_cli(capsys, "check", str(out / "certificate.json"))
+    assert code == 0, text
+
+
+def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, monkeypatch,
+                                                         capsys):
+    _, done = quick_run
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("dataset.npz", "dataset.json"):
+        shutil.copy(done / name, out / name)
+    shutil.copytree(done / "imitation", out / "imitation")
+    real_step, calls = certified_module._step, []
+
+    def interrupted_step(*args, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_step(*args, **kw)
+
+    monkeypatch.setattr(certified_module, "_step", interrupted_step)
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "certified")
+    assert code == 130 and "--resume" in err and "Traceback" not in err
+    assert json.loads((out / "checkpoint.json").read_text())["step"] == 2
+    assert len(_lines(out / "log.jsonl")) == 2
+    monkeypatch.setattr(certified_module, "_step", real_step)
+    code, text, _ = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                            "certified", "--resume")
+    assert code == 0 and "resuming at step 2" in text
+    log = _lines(out / "log.jsonl")
+    assert [r["step"] for r in log] == list(range(1, QUICK_STEPS + 1))
+    # the same steps as the uninterrupted run
+    whole = _lines(done / "log.jsonl")
+    assert log[-1]["area"] == pytest.approx(whole[-1]["area"], rel=1e-6)
+
+
+@pytest.mark.parametrize("argv, config, flag", [
+    (["--lam", "-1"], None, "--lam"),
+    (["--widths", "8,0"], None, "--widths"),
+    (["--eps1", "2"], None, "--eps1"),
+    (["--stage", "final"], None, "--stage"),
+    (["--stage", "certified", "--resume"], None, "--resume"),
+    (["--stage", "expert", "--resume"], None, "--resume"),
+    ([], "lam = 0.1\nlamda = 2\n", "--config"),
+    ([], "steps = 'many'\n", "--steps"),
+    ([], "lam = [1,\n", "--config"),
+])
+def test_bad_input_is_one_line_naming_the_flag(tmp_path, capsys, argv, config, flag):
+    if config is not None:
+        (tmp_path / "train.toml").write_text(config)
+        argv = [*argv, "--config", str(tmp_path / "train.toml")]
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(tmp_path / "out"), *argv)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and flag in lines[0], err
+
+
+def test_init_weights_of_other_widths_are_refused(quick_run, tmp_path, capsys):
+    _, done = quick_run
+    out = tmp_path / "run"
+    out.mkdir()
+    for name in ("dataset.npz", "dataset.json"):
+        shutil.copy(done / name, out / name)
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "imitate",
+                           "--widths", "16,16", "--init-weights", str(done / "imitation"))
+    assert code == 2 and "16" in err and len(err.strip().splitlines()) == 1, err
