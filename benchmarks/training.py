@@ -33,7 +33,10 @@ def _pipeline(quick: bool) -> dict:
     times = {}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "train"
-        base = ["train", "--out", str(out)] + (["--quick"] if quick else [])
+        # --quick: the pipeline's timings, not its validation (tests/training runs that)
+        base = ["train", "--out", str(out)] + (
+            ["--quick", "--validate-samples", "1000", "--grid", "0", "--falsify-iterations", "2",
+             "--pareto-eps-scales", "1", "--pareto-xi-ratios", "0.1"] if quick else [])
         for stage in ("expert", "imitate", "certified", "final"):
             t0 = time.perf_counter()
             code = cli_main([*base, "--stage", stage])

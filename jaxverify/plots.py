@@ -95,6 +95,11 @@ def _ellipse_points(P1: np.ndarray, num: int = 400) -> np.ndarray:
     return (vecs @ (np.vstack([np.cos(t), np.sin(t)]) / np.sqrt(vals)[:, None])).T
 
 
+def _radius_label(bar: np.ndarray) -> str:
+    """The region lines' value in a legend: the radius, or ``p_bar_j`` when they differ."""
+    return f"{bar[0]:g}" if np.all(bar == bar[0]) else "\\bar p_j"
+
+
 def _region_lines(ax, W1: np.ndarray, p_bar: np.ndarray, xlim, ylim, **style) -> None:
     """``|W1_j x| = p_bar_j`` for each row j, clipped to the axes box."""
     xs = np.linspace(*xlim, 2)
@@ -139,7 +144,8 @@ def plot_roa(certificates, path=None, W1=None, phi: float | None = None, labels=
         extent = np.maximum(extent, np.abs(pts).max(axis=0))
         s = cert.settings
         label = labels[i] if labels is not None else (
-            f"{cert.scheme}, {cert.profile}, $\\delta_\\rho$={s.get('delta_rho', '?')}"
+            f"{cert.scheme}, {cert.profile}, $\\delta_\\rho$="
+            + ("per neuron" if isinstance(s.get("delta_rho"), list) else str(s.get("delta_rho", "?")))
             + (f", $\\vartheta_u$={s['vartheta_max']}" if "vartheta_max" in s else ""))
         color = colors[len(drawn) % len(colors)]
         ax.plot(pts[:, 0], pts[:, 1], color=color, lw=1.6, label=label)
@@ -156,12 +162,12 @@ def plot_roa(certificates, path=None, W1=None, phi: float | None = None, labels=
         seen = {}
         for cert, color in drawn:
             value = cert.settings.get("delta_rho")
-            if value is not None and value not in seen:
-                seen[value] = color
-        bars = [(np.full(W1.shape[0], v), c) for v, c in seen.items()]
+            if value is not None:
+                seen.setdefault(tuple(np.ravel(np.asarray(value, np.float64))), color)
+        bars = [(np.broadcast_to(np.asarray(v), (W1.shape[0],)), c) for v, c in seen.items()]
     for k, (bar, color) in enumerate(bars):
         _region_lines(ax, W1, bar, xlim, ylim, color=color, lw=0.6, ls="--", alpha=0.6,
-                      label=f"$|W_{{1,j}} x| = {bar[0]:g}$")
+                      label=f"$|W_{{1,j}} x| = {_radius_label(bar)}$")
     if phi is not None:
         for s in (phi, -phi):
             ax.axvline(s, color="k", lw=1.0, ls=":", label=f"$|x_1| = {phi:g}$" if s > 0 else None)
@@ -260,7 +266,7 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, tran
     if W1 is not None and p_bar is not None:
         bar = np.broadcast_to(np.asarray(p_bar, np.float64), (W1.shape[0],))
         _region_lines(ax, W1, bar, xlim, ylim, color="0.4", lw=0.6, ls="--", alpha=0.6,
-                      label=f"$|W_{{1,j}} x| = {bar[0]:g}$")
+                      label=f"$|W_{{1,j}} x| = {_radius_label(bar)}$")
     if phi is not None:
         for s in (phi, -phi):
             ax.axvline(s, color="k", lw=1.0, ls=":", label=f"$|x_1| = {phi:g}$" if s > 0 else None)

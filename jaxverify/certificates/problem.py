@@ -79,6 +79,26 @@ def xi_ratio_lmis(xi_ratio: Any) -> list[LMI]:
     return [LMI("xi_ratio", lambda v: v["Xi1"] - c * v["Xi2"], False, ">=0")]
 
 
+def check_radii(value: Any) -> float | np.ndarray:
+    """``delta_rho``: one radius for every first-layer neuron (a float > 0), or one per neuron
+    (a vector of them, ``p_bar_j``; its length is checked against ``a_1`` by
+    :func:`network_model`). Traced values pass unchecked, as in :func:`check_real`."""
+    if isinstance(value, jax.core.Tracer):
+        return value
+    if isinstance(value, (list, tuple)) or (hasattr(value, "shape") and np.ndim(value) == 1):
+        try:
+            radii = np.asarray(value, np.float64)
+        except (TypeError, ValueError):
+            raise SettingError(f"expected delta_rho a number or a vector of numbers, got "
+                               f"{value!r}") from None
+        if radii.ndim != 1 or radii.size < 1 or not np.all(np.isfinite(radii)) \
+                or np.any(radii <= 0):
+            raise SettingError(f"expected delta_rho a vector of finite radii > 0 (one per "
+                               f"first-layer neuron), got {np.asarray(value).tolist()!r}")
+        return radii
+    return check_real("delta_rho", value, lo=0.0, strict_lo=True)
+
+
 def check_vartheta(name: str, value: Any) -> int:
     """An integer sampling interval ``>= 1`` (Section 3.1: ``vartheta in N_{>=1}``)."""
     v = check_real(name, value, lo=1.0)
@@ -101,7 +121,7 @@ def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: s
         raise SettingError(f"expected objective in {OBJECTIVES}, got {objective!r}")
     if saturation not in SATURATION_MODES:
         raise SettingError(f"expected saturation in {SATURATION_MODES}, got {saturation!r}")
-    dr = check_real("delta_rho", delta_rho, lo=0.0, strict_lo=True)
+    dr = check_radii(delta_rho)
     ds = None if delta_sigma is None else check_real("delta_sigma", delta_sigma, lo=0.0,
                                                      strict_lo=True)
     require_solvers(options)
@@ -170,7 +190,11 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
                            "got non-zero biases")
     a1 = net.widths[0]
     dtype = jnp.float64  # the LMIs are float64 (callers run this inside jax.enable_x64)
-    box = Interval(jnp.full((a1,), -delta_rho), jnp.full((a1,), delta_rho))
+    if np.ndim(delta_rho) == 1 and np.shape(delta_rho) != (a1,):
+        raise ShapeError(f"expected delta_rho a number or {a1} radii (one per first-layer "
+                         f"neuron), got {np.shape(delta_rho)[0]}")
+    radii = jnp.broadcast_to(jnp.asarray(delta_rho, dtype), (a1,))
+    box = Interval(-radii, radii)
     ns = network_sectors(net, box, start="preactivation", radius_rule=profile)
     rho_h, sigma_true = ns.rho.astype(dtype), ns.sigma.astype(dtype)
     out = ns.intervals[-1]
@@ -231,8 +255,8 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
                 preactivation_intervals=[[_facts(box.lower), _facts(box.upper)]
                                          for box in ns.intervals],
                 rho=_facts(rho), sigma=_facts(sigma))
-    p_bar = (jnp.full((a1,), delta_rho, dtype) if isinstance(delta_rho, jax.core.Tracer)
-             else np.full(a1, float(delta_rho)))  # traced: certified training's gradient
+    p_bar = (radii if isinstance(delta_rho, jax.core.Tracer)  # certified training's gradient
+             else np.array(np.broadcast_to(np.asarray(delta_rho, np.float64), (a1,))))
     return NetworkModel(weights, weights[0], rho, sigma, p_bar, u_bound, mode, tuple(reasons),
                         info)
 
@@ -308,7 +332,8 @@ def base_settings(loop: Any, net: Any, model: NetworkModel, *, scheme: str, prof
     """The settings every scheme records (see :class:`Problem`)."""
     return {
         "scheme": scheme, "profile": profile, "n": int(loop.n), "z": int(loop.z),
-        "delta_rho": delta_rho, "delta_sigma": delta_sigma,
+        "delta_rho": delta_rho.tolist() if isinstance(delta_rho, np.ndarray) else delta_rho,
+        "delta_sigma": delta_sigma,
         "sigma_used_max": float(np.max(model.sigma)) if is_concrete(model.sigma) else None,
         "objective": objective,
         "u_max": net.u_max, "activation": net.activation, "widths": list(net.widths),

@@ -6,6 +6,7 @@ Only what this stage computes anew is reported: the training-time values stay in
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
@@ -16,22 +17,54 @@ import numpy as np
 from jaxverify.cli._common import CLIError
 from jaxverify.cli._output import write_json_atomic
 
+FINAL_OUTPUTS = ("certificate.json", "certificate_imitation.json", "validation.json",
+                 "pareto.json", "summary.json", "ellipses.png", "pareto.png", "training.png")
+"""What the final stage writes besides the weights; an earlier final stage's go when this one
+writes new weights, so that no certificate of other weights is left beside them."""
+
 
 def _best_network(cfg: dict, out: Path):
+    from jaxverify.errors import JaxVerifyError
     from jaxverify.network import network_from_weights
 
     path = out / "best.npz"
     if not path.exists():
         raise CLIError("--stage", f"expected {path} from the certified stage (no training-time "
                                   f"certificate yet); run --stage certified first")
-    with np.load(path) as data:
-        weights = [data[f"W{i + 1}"] for i in range(len(cfg["widths"]) + 1)
-                   if f"W{i + 1}" in data.files]
-        theta = {"weights": weights, "log_eps": data["log_eps"],
-                 "log_delta_rho": data["log_delta_rho"]}
-        start = float(data["delta_rho_start"])
-    net = network_from_weights(weights, activation=cfg["activation"], u_max=cfg["umax"])
+    try:
+        with np.load(path) as data:
+            count = 0
+            while f"W{count + 1}" in data.files:
+                count += 1
+            weights = [np.asarray(data[f"W{i + 1}"], np.float64) for i in range(count)]
+            theta = {"weights": weights, "log_eps": data["log_eps"],
+                     "log_delta_rho": data["log_delta_rho"]}
+            start = float(data["delta_rho_start"])
+        net = network_from_weights(weights, activation=cfg["activation"], u_max=cfg["umax"])
+    except (JaxVerifyError, OSError, ValueError, KeyError, TypeError) as exc:
+        raise CLIError("--stage", f"expected {path} from the certified stage, got an unreadable "
+                                  f"file ({exc}); run --stage certified again") from None
+    if net.widths != tuple(cfg["widths"]):
+        raise CLIError("--widths", f"expected the widths of {path} "
+                                   f"({','.join(map(str, net.widths))}, what the certified stage "
+                                   f"trained), got {','.join(map(str, cfg['widths']))}")
     return net, theta, start
+
+
+def _log_records(path: Path) -> list[dict]:
+    """The records of ``log.jsonl`` (none if absent); a line that is not a JSON object (cut short
+    by a killed run) is skipped: the log only feeds the figure and the summary's totals."""
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict):
+            records.append(record)
+    return records
 
 
 def _summary_row(name: str, cert, mse: float, sent: dict | None, validation) -> dict:
@@ -44,25 +77,46 @@ def _summary_row(name: str, cert, mse: float, sent: dict | None, validation) -> 
             ("survived" if validation.survived else "FAILED: " + "; ".join(validation.failures))}
 
 
-def final(cfg: dict, out: Path, cert_settings, settings, network_loader) -> bool:
+class _NoStop:
+    def check(self) -> None:
+        pass
+
+    def deferred(self):
+        return contextlib.nullcontext()
+
+
+def final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop=None) -> bool:
     """Runs the final stage; True iff the final certificate is verified and its validation
     survived. In float64 throughout: the certificate's bounds (IBP, sectors) must be those
-    that ``jaxverify check`` recomputes from the saved weights."""
+    that ``jaxverify check`` recomputes from the saved weights. ``stop``: the command's
+    interrupt flag (``check()``, ``deferred()``), checked between the parts."""
     import jax
 
     with jax.enable_x64(True):
-        return _final(cfg, out, cert_settings, settings, network_loader)
+        return _final(cfg, out, cert_settings, settings, network_loader,
+                      _NoStop() if stop is None else stop)
 
 
-def _final(cfg: dict, out: Path, cert_settings, settings, network_loader) -> bool:
+def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop) -> bool:
     import jax
     import jax.numpy as jnp
 
-    from jaxverify.network import save_weights
+    from jaxverify.cli.train import save_weights_atomic
     from jaxverify.plots import plot_pareto, plot_training, plot_validation, save_figure
-    from jaxverify.training import certify, imitation_mse, load_dataset, pareto_front, \
-        pareto_sweep, trained_settings, transmissions
-    from jaxverify.validation import figure_data, validate_certificate
+    from jaxverify.training import (
+        certify,
+        imitation_mse,
+        load_dataset,
+        pareto_front,
+        pareto_sweep,
+        trained_settings,
+        transmissions,
+    )
+    from jaxverify.validation import (
+        ValidationInterrupted,
+        figure_data,
+        validate_certificate,
+    )
 
     t0 = time.perf_counter()
     for name, stage in (("dataset.npz", "expert"), ("imitation", "imitate"),
@@ -79,32 +133,44 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader) -> boo
                                        cfg["umax"]))
 
     net, theta, start = _best_network(cfg, out)
-    save_weights(net, out / "weights")
-    save_weights(net, out / "weights.npz")
+    imitation = network_loader(cfg, out / "imitation")
+    records = _log_records(out / "log.jsonl")
+    with stop.deferred():
+        for name in FINAL_OUTPUTS:
+            (out / name).unlink(missing_ok=True)
+        save_weights_atomic(net, out / "weights")
+        save_weights_atomic(net, out / "weights.npz")
     cert_settings = dataclasses.replace(cert_settings, delta_rho=start)  # searched, if it was
     trained = trained_settings(theta, cert_settings, settings)
     cert = certify(net, trained, weights_path=out / "weights")
     write_json_atomic(out / "certificate.json", cert.to_json_dict())
     print(f"final certificate (from scratch): {cert.status.value}, area "
           f"{None if cert.ellipsoid is None else round(cert.ellipsoid.area, 4)}")
-    imitation = network_loader(cfg, out / "imitation")
+    stop.check()
     cert0 = certify(imitation, cert_settings, weights_path=out / "imitation")
     write_json_atomic(out / "certificate_imitation.json", cert0.to_json_dict())
     print(f"imitation-only certificate: {cert0.status.value}, area "
           f"{None if cert0.ellipsoid is None else round(cert0.ellipsoid.area, 4)}")
+    stop.check()
     key = jax.random.key(cfg["seed"])
     report, sent, sent0 = None, None, None
     if cert.verified:
-        with jax.enable_x64(True):
-            report = validate_certificate(cert, trained.loop(), net, key=key,
-                                          samples=cfg["validate_samples"],
-                                          steps=cfg["validate_steps"], grid=cfg["grid"],
-                                          falsify_starts=cfg["falsify_starts"],
-                                          falsify_iterations=cfg["falsify_iterations"],
-                                          progress=True)
+        try:
+            with jax.enable_x64(True):
+                report = validate_certificate(cert, trained.loop(), net, key=key,
+                                              samples=cfg["validate_samples"],
+                                              steps=cfg["validate_steps"], grid=cfg["grid"],
+                                              falsify_starts=cfg["falsify_starts"],
+                                              falsify_iterations=cfg["falsify_iterations"],
+                                              progress=True)
+        except ValidationInterrupted as exc:  # Ctrl-C: the partial report is kept
+            with stop.deferred():
+                write_json_atomic(out / "validation.json", exc.report.to_json_dict())
+            raise KeyboardInterrupt from None
         write_json_atomic(out / "validation.json", report.to_json_dict())
         print("validation: " + ("survived" if report.survived
                                 else "FAILED: " + "; ".join(report.failures)))
+        stop.check()
         sent = transmissions(cert, net, key=key)
         fig = plot_validation(**figure_data(report, cert, net))
         if cert0.verified:
@@ -114,15 +180,14 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader) -> boo
         save_figure(fig, out / "ellipses.png")
     if cert0.verified:
         sent0 = transmissions(cert0, imitation, key=key)
+    stop.check()
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
-                          xi_ratios=cfg["pareto_xi_ratios"], key=key)
+                          xi_ratios=cfg["pareto_xi_ratios"], key=key,
+                          progress=lambda done, total: stop.check())
     front = pareto_front(points)
     write_json_atomic(out / "pareto.json", {"points": [dataclasses.asdict(p) for p in points],
                                             "front": [dataclasses.asdict(p) for p in front]})
     save_figure(plot_pareto(points, front), out / "pareto.png")
-    log = out / "log.jsonl"
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] \
-        if log.exists() else []
     if records:
         save_figure(plot_training(records), out / "training.png")
     rows = [_summary_row("imitation only", cert0, mse(imitation), sent0, None),

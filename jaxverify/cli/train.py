@@ -20,32 +20,57 @@ certificate: ``summary.json`` reports the final certificate and its validation o
 
 from __future__ import annotations
 
+import _thread
+import contextlib
 import dataclasses
 import json
 import math
+import signal
+import sys
+import tempfile
+import threading
 import time
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from jaxverify.cli._common import EXIT_NEGATIVE, CLIError, check_number, exit_codes_epilog
+from jaxverify.cli._common import (
+    EXIT_NEGATIVE,
+    MAX_INTERVAL,
+    CLIError,
+    check_g,
+    check_number,
+    exit_codes_epilog,
+)
 from jaxverify.cli._output import interrupted, write_json_atomic
 
 STAGES = ("expert", "imitate", "certified", "final")
+MAX_SEED = 2**32 - 1
+"""The largest ``--seed`` (JAX's keys take 32-bit seeds)."""
+
+
+def _items(text) -> list[str]:
+    """The comma-separated items of ``text`` (a trailing comma allowed); ValueError on an empty
+    item (``8,,8``) or none at all."""
+    items = [v.strip() for v in str(text).split(",")]
+    if len(items) > 1 and items[-1] == "":
+        items.pop()
+    if any(v == "" for v in items):
+        raise ValueError(text)
+    return items
 
 
 def _ints(text) -> tuple[int, ...]:
-    return tuple(int(v) for v in str(text).split(",") if v.strip())
+    return tuple(int(v) for v in _items(text))
 
 
 def _floats(text) -> tuple[float, ...]:
-    return tuple(float(v) for v in str(text).split(",") if v.strip())
+    return tuple(float(v) for v in _items(text))
 
 
 def _ratios(text) -> tuple[float | None, ...]:
-    return tuple(None if v.strip().lower() == "none" else float(v)
-                 for v in str(text).split(",") if v.strip())
+    return tuple(None if v.lower() == "none" else float(v) for v in _items(text))
 
 
 def _ratio(text) -> float | None:
@@ -94,6 +119,8 @@ SETTINGS = (
     ("term", str, "logdet", None, "certified: logdet (area) or trace"),
     ("train_eps", _flag, True, None, "certified: also train eps1, eps2 (true/false)"),
     ("train_delta_rho", _flag, True, None, "certified: also train delta_rho (true/false)"),
+    ("region_radii", str, "shared", None, "certified: shared (one delta_rho) or per-neuron "
+                                          "(one radius p_bar_j per first-layer neuron)"),
     ("delta_rho", float, 0.1, None, "certificate: first-layer pre-activation radius"),
     ("vartheta_min", int, 1, None, "certificate: smallest check interval"),
     ("vartheta_max", int, 5, None, "certificate: largest check interval"),
@@ -114,6 +141,63 @@ SETTINGS = (
      "final: xi_ratio values of the trigger sweep (none: free)"),
 )
 _NAMES = {name for name, *_ in SETTINGS}
+_LISTS = (_ints, _floats, _ratios)
+
+
+def _text(value) -> str:
+    """A setting's value as it is typed after its flag (``32,32``, ``none``, ``true``)."""
+    if isinstance(value, tuple):
+        return ",".join(_text(v) for v in value)
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)
+
+
+def _expected(parse, default) -> str:
+    """What a setting's flag takes, for the error of a value that does not parse."""
+    example = _text(default)
+    return {int: f"an integer like {example}", float: f"a number like {example}",
+            _flag: "true or false", _ratio: f"a number or none, like {example}",
+            _ints: f"comma-separated integers like {example}",
+            _floats: f"comma-separated numbers like {example}",
+            _ratios: f"comma-separated numbers or none, like {example}",
+            str: "a string" if default is None else f"a string like {example}"}.get(
+        parse, f"a value like {example}")
+
+
+def _from_toml(parse, value) -> str:
+    """A TOML value as its flag's text; ValueError when its TOML type is not the setting's (a
+    list where one value is expected, a float or a boolean for an integer, a table)."""
+    def number(v, integer: bool) -> bool:
+        return not isinstance(v, bool) and isinstance(v, int if integer else (int, float))
+
+    if parse in _LISTS:
+        items = value if isinstance(value, list) else [value]
+        if not items or not all(
+                number(v, parse is _ints) or (parse is _ratios and isinstance(v, str)
+                                              and v.strip().lower() == "none")
+                or (not isinstance(value, list) and isinstance(v, str)) for v in items):
+            raise ValueError(value)
+        return ",".join(str(v) for v in items)
+    ok = {int: lambda v: number(v, True) or isinstance(v, str),
+          float: lambda v: number(v, False) or isinstance(v, str),
+          _ratio: lambda v: number(v, False) or isinstance(v, str),
+          _flag: lambda v: isinstance(v, (bool, str)),
+          str: lambda v: isinstance(v, str)}.get(parse, lambda v: isinstance(v, (str, int, float)))
+    if not ok(value):
+        raise ValueError(value)
+    return _text(value)
+
+
+def _toml_text(value) -> str:
+    """A TOML value as written in the file (``[8, 8]``, ``"abc"``, ``true``, ``inf``)."""
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_text(v) for v in value) + "]"
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return json.dumps(value, default=str)
 
 
 def add_parser(sub) -> None:
@@ -149,53 +233,101 @@ def resolve(args) -> dict:
                 raw = tomllib.load(f)
         except OSError as exc:
             raise CLIError("--config", f"cannot read {args.config}: {exc.strerror}") from None
-        except tomllib.TOMLDecodeError as exc:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise CLIError("--config", f"expected a TOML file, got {args.config}: {exc}") from None
-        config = {k.replace("-", "_"): v for k, v in raw.items()}
+        config = {}
+        for key, value in raw.items():
+            name = key.replace("-", "_")
+            if name in config:
+                raise CLIError("--config", f"expected each key once in {args.config}, got "
+                                           f"{name} twice (- and _ spell the same key)")
+            config[name] = value
         unknown = sorted(set(config) - _NAMES)
         if unknown:
+            extra = [k for k in unknown if k in ("out", "config", "stage", "quick", "resume")]
             raise CLIError("--config", f"unknown keys {unknown} in {args.config}; expected keys "
-                                       f"named as the flags, e.g. {sorted(_NAMES)[:4]}")
-    out = {}
+                                       f"named as the settings' flags, e.g. {sorted(_NAMES)[:4]}"
+                                       + (f" ({', '.join('--' + k for k in extra)}: on the "
+                                          f"command line only)" if extra else ""))
+    out, from_config = {}, {}
     for name, parse, default, quick, _ in SETTINGS:
         flag = "--" + name.replace("_", "-")
         value = getattr(args, name)
-        source = flag
+        source, shown = flag, repr(value)
         if value is None and name in config:
             value, source = config[name], f"{flag} (in {args.config})"
-            if isinstance(value, list):
-                value = ",".join("none" if v is None else str(v) for v in value)
+            from_config[flag] = source
+            shown = _toml_text(value)
+            try:
+                value = _from_toml(parse, value)
+            except ValueError:
+                raise CLIError(source, f"expected {_expected(parse, default)}, got {shown}"
+                               ) from None
         if value is None:
             out[name] = quick if args.quick and quick is not None else default
             continue
         try:
             out[name] = parse(value)
-        except (TypeError, ValueError):
-            raise CLIError(source, f"expected a value like {default!r}, got {value!r}") from None
-    _check(out)
+        except (TypeError, ValueError, OverflowError):
+            raise CLIError(source, f"expected {_expected(parse, default)}, got {shown}"
+                           ) from None
+    try:
+        _check(out)
+    except CLIError as exc:  # a value out of range from the TOML file: named as in the file
+        flag, _, message = str(exc).partition(": ")
+        if flag in from_config:
+            raise CLIError(from_config[flag], message) from None
+        raise
     return out
 
 
 def _check(cfg: dict) -> None:
+    from jaxverify.activations import ACTIVATIONS
+
     if cfg["expert"] not in ("mpc", "lqr"):
         raise CLIError("--expert", f"expected mpc or lqr, got {cfg['expert']!r}")
+    if cfg["region_radii"] not in ("shared", "per-neuron"):
+        raise CLIError("--region-radii", f"expected shared or per-neuron, got "
+                                         f"{cfg['region_radii']!r}")
     if cfg["term"] not in ("logdet", "trace"):
         raise CLIError("--term", f"expected logdet or trace, got {cfg['term']!r}")
-    for flag, lo in (("samples", 1), ("horizon", 1), ("epochs", 0), ("batch_size", 1),
+    if cfg["activation"] not in ACTIVATIONS:
+        raise CLIError("--activation", f"expected one of {', '.join(sorted(ACTIVATIONS))}, got "
+                                       f"{cfg['activation']!r}")
+    for flag, lo in (("samples", 1), ("epochs", 0), ("batch_size", 1),
                      ("falsify_starts", 1), ("falsify_iterations", 0),
-                     ("steps", 0), ("validate_samples", 1), ("validate_steps", 1), ("grid", 0),
-                     ("vartheta_min", 1), ("vartheta_max", 1)):
+                     ("steps", 1), ("validate_samples", 1), ("validate_steps", 1), ("grid", 0)):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=lo, integer=True)
-    for flag in ("lam", "lam_infeasible", "mse_floor"):
+    for flag in ("horizon", "vartheta_min", "vartheta_max"):
+        check_number("--" + flag.replace("_", "-"), cfg[flag], lo=1, hi=MAX_INTERVAL,
+                     integer=True)
+    check_number("--seed", cfg["seed"], lo=0, hi=MAX_SEED, integer=True)
+    for flag in ("lam", "lam_infeasible", "mse_floor", "settings_learning_rate"):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=0)
     for flag in ("imitation_lr", "learning_rate", "delta_rho", "umax", "g", "first_layer_scale"):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=0, lo_open=True)
     for flag in ("eps1", "eps2"):
         check_number("--" + flag, cfg[flag], lo=0, hi=1, lo_open=True)
-    if len(cfg["box"]) != 2 or min(cfg["box"]) <= 0:
-        raise CLIError("--box", f"expected two half-widths > 0, got {cfg['box']}")
+    check_number("--mu", cfg["mu"], lo=0, hi=1, hi_open=True)
+    check_g(cfg["mu"], cfg["g"], where="Theorem 1")
+    if cfg["mse_budget"] is not None:
+        check_number("--mse-budget", cfg["mse_budget"], lo=1,
+                     note=" (a factor of the imitation MSE; none: no budget)")
+    if cfg["xi_ratio"] is not None:
+        check_number("--xi-ratio", cfg["xi_ratio"], lo=0, lo_open=True,
+                     note=" (Xi1 >= xi_ratio Xi2; none: free)")
+    if len(cfg["box"]) != 2 or not all(math.isfinite(b) and b > 0 for b in cfg["box"]):
+        raise CLIError("--box", f"expected two finite half-widths > 0 (X1,X2), got "
+                                f"{_text(cfg['box'])}")
     if not cfg["widths"] or min(cfg["widths"]) < 1:
-        raise CLIError("--widths", f"expected hidden widths >= 1, got {cfg['widths']}")
+        raise CLIError("--widths", f"expected hidden widths >= 1, got {_text(cfg['widths'])}")
+    for scale in cfg["pareto_eps_scales"]:
+        check_number("--pareto-eps-scales", scale, lo=0, lo_open=True,
+                     note=" each (multipliers of eps1, eps2)")
+    for ratio in cfg["pareto_xi_ratios"]:
+        if ratio is not None:
+            check_number("--pareto-xi-ratios", ratio, lo=0, lo_open=True,
+                         note=" each, or none")
     if cfg["vartheta_min"] > cfg["vartheta_max"]:
         raise CLIError("--vartheta-min", f"expected <= --vartheta-max {cfg['vartheta_max']}, "
                                          f"got {cfg['vartheta_min']}")
@@ -210,10 +342,86 @@ def _cert_settings(cfg: dict):
                                xi_ratio=cfg["xi_ratio"])
 
 
-def _progress(label: str):
-    """A rich progress bar as a ``(done, total)`` callback, closed by ``.stop()``."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, \
-        TimeRemainingColumn
+class _Interrupts:
+    """Ctrl-C during ``train``: a :class:`KeyboardInterrupt`, and a flag checked again at every
+    progress update, step and stage.
+
+    A KeyboardInterrupt raised while JAX's garbage-collection callback runs is swallowed there
+    ("Exception ignored in: <function _xla_gc_callback ...>", a traceback, and the run went on
+    to the end with exit 0): the unraisable hook then keeps it quiet and raises it again, from
+    the main thread, a moment later. Within :meth:`deferred` (the writes of a stage's results)
+    an interrupt takes effect once the writes are complete."""
+
+    def __init__(self):
+        self.flag = False
+        self.checkpoint_steps = 0  # steps this run wrote to the checkpoint
+        self.finished: list[str] = []  # stages this run finished
+        self._defer = 0
+        self._saved = None
+
+    def __enter__(self):
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is not signal.SIG_IGN):  # (nohup, cmd &)
+            self._saved = (signal.getsignal(signal.SIGINT), sys.unraisablehook)
+            signal.signal(signal.SIGINT, self._handler)
+            sys.unraisablehook = self._unraisable
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Restores Python's handlers; later interrupts are Python's again."""
+        saved, self._saved = self._saved, None
+        if saved is not None:
+            signal.signal(signal.SIGINT, saved[0])
+            sys.unraisablehook = saved[1]
+
+    def _handler(self, signum, frame) -> None:
+        self.flag = True
+        if self._defer == 0 and self._saved is not None:
+            raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable) -> None:
+        if issubclass(unraisable.exc_type, KeyboardInterrupt) and self._saved is not None:
+            timer = threading.Timer(0.05, self._again)
+            timer.daemon = True
+            timer.start()
+        elif self._saved is not None:
+            self._saved[1](unraisable)
+        else:
+            sys.__unraisablehook__(unraisable)
+
+    def _again(self) -> None:
+        if self._saved is not None and self.flag:
+            _thread.interrupt_main(signal.SIGINT)
+
+    def check(self) -> None:
+        """Raises KeyboardInterrupt if Ctrl-C was pressed (and not within :meth:`deferred`)."""
+        if self.flag and self._defer == 0 and self._saved is not None:
+            raise KeyboardInterrupt
+
+    @contextlib.contextmanager
+    def deferred(self):
+        """Writes that an interrupt does not cut short: it takes effect after them."""
+        self._defer += 1
+        try:
+            yield
+        finally:
+            self._defer -= 1
+        self.check()
+
+
+def _progress(label: str, stop: _Interrupts):
+    """A rich progress bar as a ``(done, total)`` callback, closed by ``.stop()``; each update
+    checks ``stop``."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     bar = Progress(f"[bold]{label}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                    TimeRemainingColumn(), transient=False)
@@ -222,79 +430,173 @@ def _progress(label: str):
 
     def update(done, total):
         bar.update(task, completed=done, total=total)
+        stop.check()
 
     update.stop = bar.stop
     return update
 
 
-def _expert(cfg: dict, out: Path) -> None:
+def _expert(cfg: dict, out: Path, stop: _Interrupts) -> None:
+    from jaxverify.errors import JaxVerifyError
     from jaxverify.systems import pendulum
-    from jaxverify.training import (MPCSettings, lqr_dataset, lqr_saturated, mpc_dataset,
-                                    sample_box, save_dataset)
+    from jaxverify.training import (
+        MPCSettings,
+        lqr_dataset,
+        lqr_saturated,
+        mpc_dataset,
+        sample_box,
+        save_dataset,
+    )
 
     loop = pendulum()
     box = np.asarray(cfg["box"], np.float64)
     states = sample_box(cfg["seed"], -box, box, cfg["samples"])
     t0 = time.perf_counter()
-    if cfg["expert"] == "mpc":
-        bar = _progress("expert (MPC)")
-        try:
-            ds = mpc_dataset(loop, MPCSettings(horizon=cfg["horizon"], u_max=cfg["umax"]),
-                             states, progress=bar)
-        finally:
-            bar.stop()
-    else:
-        ds = lqr_dataset(loop, lqr_saturated(loop, u_max=cfg["umax"]), states)
-    save_dataset(ds, out / "dataset")
+    try:
+        if cfg["expert"] == "mpc":
+            bar = _progress("expert (MPC)", stop)
+            try:
+                ds = mpc_dataset(loop, MPCSettings(horizon=cfg["horizon"], u_max=cfg["umax"]),
+                                 states, progress=bar)
+            finally:
+                bar.stop()
+        else:
+            ds = lqr_dataset(loop, lqr_saturated(loop, u_max=cfg["umax"]), states)
+    except JaxVerifyError as exc:  # e.g. the MPC infeasible at every state of the box
+        raise CLIError("--box", f"{exc} (--box {_text(cfg['box'])}, --samples "
+                                f"{cfg['samples']}, --expert {cfg['expert']})") from None
+    with stop.deferred():
+        save_dataset(ds, out / "dataset")
     print(f"expert: {ds.size} states with an action, {ds.infeasible_count} infeasible of "
           f"{ds.requested} ({time.perf_counter() - t0:.1f} s) -> {out / 'dataset.npz'}")
 
 
 def _load_dataset(out: Path):
+    from jaxverify.errors import JaxVerifyError
     from jaxverify.training import load_dataset
 
     if not (out / "dataset.npz").exists():
         raise CLIError("--stage", f"expected {out / 'dataset.npz'} from the expert stage; run "
                                   f"--stage expert (or all) first")
-    return load_dataset(out / "dataset")
+    try:
+        return load_dataset(out / "dataset")
+    except (JaxVerifyError, OSError, ValueError, KeyError) as exc:
+        raise CLIError("--stage", f"expected a readable data set in {out} from the expert stage "
+                                  f"({exc}); run --stage expert (or all) again") from None
 
 
-def _imitate(cfg: dict, out: Path) -> None:
-    from jaxverify.network import load_weights, save_weights
+def _init_network(cfg: dict):
+    """``--init-weights`` loaded and checked against the settings (before any work), or None."""
+    from jaxverify.errors import JaxVerifyError
+    from jaxverify.network import load_weights
+
+    path = cfg["init_weights"]
+    if path is None:
+        return None
+    if not Path(path).exists():
+        raise CLIError("--init-weights", f"expected a directory of W1.csv, W2.csv, ... or a .npz "
+                                         f"file, got {path}, which does not exist")
+    try:
+        net = load_weights(path, activation=cfg["activation"])
+    except (JaxVerifyError, OSError, ValueError) as exc:
+        raise CLIError("--init-weights", str(exc)) from None
+    if net.widths != tuple(cfg["widths"]):
+        raise CLIError("--init-weights", f"expected hidden widths {_text(cfg['widths'])} (--widths), "
+                                         f"got {_text(net.widths)} in {path}")
+    if (net.n, net.m) != (2, 1):
+        raise CLIError("--init-weights", f"expected a network with 2 inputs and 1 output (the "
+                                         f"pendulum's), got {net.n} input(s) and {net.m} output(s) "
+                                         f"in {path}")
+    if net.has_bias and any(np.any(np.asarray(b) != 0) for b in net.biases):
+        raise CLIError("--init-weights", f"expected a bias-free network, got biases in {path}")
+    return net
+
+
+def save_weights_atomic(net, path: Path) -> None:
+    """:func:`~jaxverify.network.save_weights` to a directory (or ``.npz``) that replaces
+    ``path`` whole: no file of an earlier network (a ``W3.csv`` of a deeper one) survives, and
+    an interrupted save leaves the earlier directory as it was."""
+    import shutil
+
+    from jaxverify.network import save_weights
+
+    if path.suffix == ".npz":
+        tmp = path.with_name(path.name + ".tmp.npz")
+        save_weights(net, tmp)
+        tmp.replace(path)
+        return
+    tmp = Path(tempfile.mkdtemp(prefix=path.name + ".tmp-", dir=path.parent))
+    try:
+        save_weights(net, tmp)
+        old = None
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=path.name + ".old-", dir=path.parent))
+            path.replace(old / path.name)
+        tmp.replace(path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _imitate(cfg: dict, out: Path, stop: _Interrupts) -> None:
     from jaxverify.training import ImitationSettings, imitate
 
     ds = _load_dataset(out)
-    init = None if cfg["init_weights"] is None else load_weights(
-        cfg["init_weights"], activation=cfg["activation"])
+    init = _init_network(cfg)
     settings = ImitationSettings(widths=cfg["widths"], activation=cfg["activation"],
                                  learning_rate=cfg["imitation_lr"], batch_size=cfg["batch_size"],
                                  epochs=cfg["epochs"], seed=cfg["seed"], u_max=cfg["umax"],
                                  first_layer_scale=cfg["first_layer_scale"])
-    bar = _progress("imitation")
+    bar = _progress("imitation", stop)
     t0 = time.perf_counter()
     try:
         res = imitate(ds, settings, init=init, progress=bar)
     finally:
         bar.stop()
-    save_weights(res.network, out / "imitation")
-    write_json_atomic(out / "imitation.json", {
-        "train_mse": res.train_mse, "validation_mse": res.validation_mse,
-        "initial_mse": res.initial_mse, "history": list(res.history),
-        "seconds": time.perf_counter() - t0, "settings": dataclasses.asdict(settings)})
+    with stop.deferred():
+        save_weights_atomic(res.network, out / "imitation")
+        write_json_atomic(out / "imitation.json", {
+            "train_mse": res.train_mse, "validation_mse": res.validation_mse,
+            "initial_mse": res.initial_mse, "history": list(res.history),
+            "seconds": time.perf_counter() - t0, "settings": dataclasses.asdict(settings)})
     print(f"imitation: MSE {res.initial_mse:.4g} -> {res.train_mse:.4g} (validation "
           f"{res.validation_mse}) -> {out / 'imitation'}")
 
 
 def _network(cfg: dict, path: Path):
-    """The network saved at ``path``, in float64 (what its certificates are computed with)."""
+    """The network saved at ``path``, in float64 (what its certificates are computed with); its
+    widths must be ``--widths``."""
     import jax
 
+    from jaxverify.errors import JaxVerifyError
     from jaxverify.network import load_weights
 
     if not path.exists():
-        raise CLIError("--stage", f"expected {path} from an earlier stage; run it first")
-    with jax.enable_x64(True):
-        return load_weights(path, activation=cfg["activation"], u_max=cfg["umax"])
+        raise CLIError("--stage", f"expected {path} from the imitate stage; run --stage imitate "
+                                  f"(or all) first")
+    try:
+        with jax.enable_x64(True):
+            net = load_weights(path, activation=cfg["activation"], u_max=cfg["umax"])
+    except (JaxVerifyError, OSError, ValueError) as exc:
+        raise CLIError("--stage", f"expected a readable network in {path} from the imitate stage "
+                                  f"({exc}); run --stage imitate (or all) again") from None
+    if net.widths != tuple(cfg["widths"]):
+        raise CLIError("--widths", f"expected the widths of {path} ({_text(net.widths)}, what "
+                                   f"the imitate stage trained), got {_text(cfg['widths'])}; "
+                                   f"pass --widths {_text(net.widths)} or run --stage imitate "
+                                   f"again")
+    try:  # what the CSV files do not say: the activation and the saturation it was trained with
+        trained = json.loads((path.parent / "imitation.json").read_text())["settings"]
+    except (OSError, ValueError, KeyError, TypeError):
+        trained = {}
+    for name, key, text in (("activation", "activation", str), ("umax", "u_max", _text)):
+        if key in trained and trained[key] != cfg[name]:
+            raise CLIError("--" + name, f"expected {text(trained[key])}, what the imitate stage "
+                                        f"trained {path} with ({path.parent / 'imitation.json'}), "
+                                        f"got {text(cfg[name])}; run --stage imitate again")
+    return net
 
 
 def _mse_function(cfg: dict, ds):
@@ -309,6 +611,10 @@ def _mse_function(cfg: dict, ds):
 _FINAL_KEYS = ("validate_samples", "validate_steps", "grid", "falsify_starts",
                "falsify_iterations", "pareto_eps_scales", "pareto_xi_ratios")
 _TRAINING_KEYS = tuple(n for n in _NAMES if n not in _FINAL_KEYS)
+CERTIFIED_OUTPUTS = ("log.jsonl", "checkpoint.msgpack", "checkpoint.json", "best.npz",
+                     "delta_rho_search.json")
+"""What the certified stage writes; a fresh (not ``--resume``) certified stage removes an earlier
+run's first, so that no checkpoint or best weights of another run are taken for this one's."""
 
 
 def certified_settings(cfg: dict):
@@ -321,7 +627,8 @@ def certified_settings(cfg: dict):
                              learning_rate=cfg["learning_rate"],
                              settings_learning_rate=cfg["settings_learning_rate"],
                              term=cfg["term"],
-                             train_eps=cfg["train_eps"], train_delta_rho=cfg["train_delta_rho"])
+                             train_eps=cfg["train_eps"], train_delta_rho=cfg["train_delta_rho"],
+                             region_radii=cfg["region_radii"])
 
 
 def _better(record: dict, best: dict, settings) -> bool:
@@ -337,14 +644,41 @@ def _better(record: dict, best: dict, settings) -> bool:
     return within and (best["step"] is None or record["area"] > best["area"])
 
 
-def _certified(cfg: dict, out: Path, resume: bool) -> None:
+def _setting_text(value) -> str:
+    return _text(tuple(value)) if isinstance(value, list) else _text(value)
+
+
+def _read_checkpoint(out: Path, template):
+    """``(state, meta)`` of the checkpoint in ``out``; a :class:`CLIError` naming ``--resume``
+    when it is missing or unreadable."""
+    from flax import serialization
+
+    ckpt, meta_path = out / "checkpoint.msgpack", out / "checkpoint.json"
+    if not (ckpt.is_file() and meta_path.is_file()):
+        raise CLIError("--resume", f"expected a checkpoint in {out} (checkpoint.msgpack and "
+                                   f"checkpoint.json), got none")
+    try:
+        meta = json.loads(meta_path.read_text())
+        missing = [k for k in ("step", "config", "best", "delta_rho_start")
+                   if not isinstance(meta, dict) or k not in meta]
+        if missing:
+            raise ValueError(f"{meta_path.name} without {', '.join(missing)}")
+        state = serialization.from_bytes(template, ckpt.read_bytes())
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CLIError("--resume", f"expected a readable checkpoint in {out}, got "
+                                   f"{type(exc).__name__}: {exc}; drop --resume to start anew"
+                       ) from None
+    return state, meta
+
+
+def _certified(cfg: dict, out: Path, resume: bool, stop: _Interrupts) -> None:
     import jax
     from flax import serialization
 
     from jaxverify.training import certified_training, initial_state, search_delta_rho
 
     ckpt, meta_path, log_path = out / "checkpoint.msgpack", out / "checkpoint.json", out / "log.jsonl"
-    if resume and not (ckpt.exists() and meta_path.exists()):
+    if resume and not (ckpt.is_file() and meta_path.is_file()):
         raise CLIError("--resume", f"expected a checkpoint in {out} (checkpoint.msgpack and "
                                    f"checkpoint.json), got none")
     ds = _load_dataset(out)
@@ -357,20 +691,25 @@ def _certified(cfg: dict, out: Path, resume: bool) -> None:
     with jax.enable_x64(True):
         template = initial_state(net, cert, settings)
     if resume:
-        meta = json.loads(meta_path.read_text())
+        state, meta = _read_checkpoint(out, template)
         changed = sorted(k for k in config if json.dumps(meta["config"].get(k)) !=
                          json.dumps(config[k], default=list))
         changed = [k for k in changed if k != "steps"]
         if changed:
-            raise CLIError("--resume", f"expected the settings of the checkpoint, got other "
-                                       f"values of {changed}; drop --resume to start anew")
-        state = serialization.from_bytes(template, ckpt.read_bytes())
+            what = "; ".join(f"--{k.replace('_', '-')} {_setting_text(config[k])} (checkpoint: "
+                             f"{_setting_text(meta['config'].get(k))})" for k in changed)
+            raise CLIError("--resume", f"expected the settings of the checkpoint, got {what}; "
+                                       f"drop --resume to start anew")
+        if settings.steps < int(state.step):
+            raise CLIError("--steps", f"expected at least the checkpoint's {int(state.step)} "
+                                      f"steps with --resume, got {settings.steps}")
         best = meta["best"]
         cert = dataclasses.replace(cert, delta_rho=meta["delta_rho_start"])
         print(f"certified: resuming at step {int(state.step)} of {settings.steps}")
     else:
-        if log_path.exists():
-            log_path.unlink()  # a fresh run: the log restarts with it
+        with stop.deferred():  # a fresh run: an earlier run's log, checkpoint and best go
+            for name in CERTIFIED_OUTPUTS:
+                (out / name).unlink(missing_ok=True)
         if cfg["search_delta_rho"]:
             t0 = time.perf_counter()
             with jax.enable_x64(True):
@@ -379,26 +718,29 @@ def _certified(cfg: dict, out: Path, resume: bool) -> None:
             print(f"certified: start at delta_rho {cert.delta_rho:.4g} (the largest of "
                   f"{len(search.trace)} trace certificates in [0.01, 2], "
                   f"{time.perf_counter() - t0:.0f} s)")
-    bar = _progress("certified training")
+    stop.check()
+    bar = _progress("certified training", stop)
     bar(0 if state is None else int(state.step), settings.steps)
 
     def on_step(new, record):
-        with log_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        if record.get("phase") == "objective" and _better(record, best, settings):
-            best.update(loss=record["loss"], step=record["step"], area=record["area"],
-                        mse=record["mse"])
-            np.savez(out / "best.npz.tmp.npz", **{f"W{i + 1}": np.asarray(w) for i, w in
-                                                  enumerate(new.certified["weights"])},
-                     log_eps=np.asarray(new.certified["log_eps"]),
-                     log_delta_rho=np.asarray(new.certified["log_delta_rho"]),
-                     delta_rho_start=cert.delta_rho)
-            (out / "best.npz.tmp.npz").replace(out / "best.npz")
-        tmp = ckpt.with_suffix(".tmp")
-        tmp.write_bytes(serialization.to_bytes(new))
-        tmp.replace(ckpt)
-        write_json_atomic(meta_path, {"step": int(new.step), "config": config, "best": best,
-                                      "delta_rho_start": cert.delta_rho}, indent=None)
+        with stop.deferred():  # the log line, best.npz and the checkpoint: all or none
+            with log_path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            if record.get("phase") == "objective" and _better(record, best, settings):
+                best.update(loss=record["loss"], step=record["step"], area=record["area"],
+                            mse=record["mse"])
+                np.savez(out / "best.npz.tmp.npz", **{f"W{i + 1}": np.asarray(w) for i, w in
+                                                      enumerate(new.certified["weights"])},
+                         log_eps=np.asarray(new.certified["log_eps"]),
+                         log_delta_rho=np.asarray(new.certified["log_delta_rho"]),
+                         delta_rho_start=cert.delta_rho)
+                (out / "best.npz.tmp.npz").replace(out / "best.npz")
+            tmp = ckpt.with_suffix(".tmp")
+            tmp.write_bytes(serialization.to_bytes(new))
+            tmp.replace(ckpt)
+            write_json_atomic(meta_path, {"step": int(new.step), "config": config, "best": best,
+                                          "delta_rho_start": cert.delta_rho}, indent=None)
+            stop.checkpoint_steps += 1
         bar(int(new.step), settings.steps)
 
     try:
@@ -409,36 +751,109 @@ def _certified(cfg: dict, out: Path, resume: bool) -> None:
           f"training-time step {best['step']} (area {best.get('area')}) -> {out / 'best.npz'}")
 
 
-def run(args) -> int:
-    from jaxverify.cli._output import check_output_path
-
-    cfg = resolve(args)
-    out = Path(args.out)
-    check_output_path("--out", out / "summary.json")
-    out.mkdir(parents=True, exist_ok=True)
-    if args.resume and args.stage not in ("certified", "all"):
-        raise CLIError("--resume", f"applies to the certified stage, got --stage {args.stage}")
-    stages = STAGES if args.stage == "all" else (args.stage,)
-    if args.resume and args.stage == "all":
-        stages = ("certified", "final")
-    t0 = time.perf_counter()
+def _writable(directory: Path) -> bool:
     try:
-        for stage in stages:
-            if stage == "expert":
-                _expert(cfg, out)
-            elif stage == "imitate":
-                _imitate(cfg, out)
-            elif stage == "certified":
-                _certified(cfg, out, args.resume)
-            else:
-                from jaxverify.cli._train_final import final
+        with tempfile.TemporaryFile(dir=directory):
+            return True
+    except OSError:
+        return False
 
-                ok = final(cfg, out, _cert_settings(cfg), certified_settings(cfg), _network)
-                print(f"train: done in {time.perf_counter() - t0:.0f} s -> {out}")
-                return 0 if ok else EXIT_NEGATIVE
-    except KeyboardInterrupt:
-        where = (f"the checkpoint in {out} keeps every finished step; --resume continues"
-                 if (out / "checkpoint.msgpack").exists() else f"finished stages are in {out}")
-        return interrupted(f"train stopped; {where}")
+
+def _out_dir(text: str) -> Path:
+    """``--out`` checked before any work: a directory, or one that can be made (not made yet)."""
+    if not str(text).strip():
+        raise CLIError("--out", "expected a directory, got an empty path")
+    out = Path(text)
+    probe = out
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise CLIError("--out", f"expected a directory, got {out}" +
+                       (", not a directory" if probe == out else f" ({probe} is not a directory)"))
+    if not _writable(probe):
+        raise CLIError("--out", f"expected a writable directory, got {out} ({probe} is not "
+                                f"writable)")
+    for name in ("summary.json", "certificate.json", "checkpoint.msgpack", "dataset.npz"):
+        if (out / name).is_dir():
+            raise CLIError("--out", f"expected {out / name} to be a file (an output), got a "
+                                    f"directory")
+    return out
+
+
+_INPUTS = {"imitate": (("dataset.npz", "expert"),),
+           "certified": (("dataset.npz", "expert"), ("imitation", "imitate")),
+           "final": (("dataset.npz", "expert"), ("imitation", "imitate"),
+                     ("best.npz", "certified"))}
+"""What each stage reads from ``--out``, and the stage that writes it."""
+
+
+def _check_inputs(out: Path, first: str, resume: bool) -> None:
+    """The first stage's inputs are in ``out`` (checked before ``out`` is made); else a
+    :class:`CLIError` saying which stage to run."""
+    if resume and not ((out / "checkpoint.msgpack").is_file()
+                       and (out / "checkpoint.json").is_file()):
+        raise CLIError("--resume", f"expected a checkpoint in {out} (checkpoint.msgpack and "
+                                   f"checkpoint.json), got none")
+    for name, stage in _INPUTS.get(first, ()):
+        if not (out / name).exists():
+            raise CLIError("--stage", f"expected {out / name} from the {stage} stage; run "
+                                      f"--stage {stage} (or all) first")
+
+
+def _stopped(out: Path, stop: _Interrupts, stage: str | None) -> str:
+    """The interrupt's line: what this run finished and how to go on."""
+    done = (f"finished: {', '.join(stop.finished)} (in {out})" if stop.finished else
+            "no stage finished in this run")
+    if stop.checkpoint_steps:
+        done += (f"; the checkpoint keeps every finished certified step (this run: "
+                 f"{stop.checkpoint_steps}); --resume continues")
+    return f"train stopped{'' if stage is None else ' in the ' + stage + ' stage'}; {done}"
+
+
+def run(args) -> int:
+    with _Interrupts() as stop:
+        stage = None
+        try:
+            cfg = resolve(args)
+            if args.resume and args.stage not in ("certified", "all"):
+                raise CLIError("--resume", f"expected --stage certified or all (--resume "
+                                           f"continues the certified stage), got --stage "
+                                           f"{args.stage}")
+            out = _out_dir(args.out)
+            stages = STAGES if args.stage == "all" else (args.stage,)
+            if args.resume and args.stage == "all":
+                stages = ("certified", "final")
+            _check_inputs(out, stages[0], args.resume)
+            if "imitate" in stages:
+                _init_network(cfg)  # refused before the expert's work, not after it
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise CLIError("--out", f"expected a directory that can be created, got {out} "
+                                        f"({exc.strerror or exc})") from None
+            t0 = time.perf_counter()
+            for name in stages:
+                stop.check()
+                stage = name
+                if stage == "expert":
+                    _expert(cfg, out, stop)
+                elif stage == "imitate":
+                    _imitate(cfg, out, stop)
+                elif stage == "certified":
+                    _certified(cfg, out, args.resume, stop)
+                else:
+                    from jaxverify.cli._train_final import final
+
+                    ok = final(cfg, out, _cert_settings(cfg), certified_settings(cfg), _network,
+                               stop=stop)
+                    stop.finished.append(stage)
+                    print(f"train: done in {time.perf_counter() - t0:.0f} s -> {out}")
+                    return 0 if ok else EXIT_NEGATIVE
+                stop.finished.append(stage)
+                stage = None
+            stop.check()
+        except KeyboardInterrupt:
+            stop.close()
+            return interrupted(_stopped(Path(args.out), stop, stage))
     print(f"train: done in {time.perf_counter() - t0:.0f} s -> {out}")
     return 0

@@ -48,6 +48,7 @@ from jaxverify.systems import Loop, pendulum
 from jaxverify.training.sensitivity import gradient_function, phase1, sensitivity
 
 TERMS = ("logdet", "trace")
+REGION_RADII = ("shared", "per-neuron")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +57,8 @@ class CertificateSettings:
     Theorem 1, sound profile; the paper's Section 5 values by default).
 
     Attributes:
-        delta_rho: first-layer pre-activation radius (``p_bar`` of every neuron).
+        delta_rho: first-layer pre-activation radius (``p_bar`` of every neuron), or one per
+            neuron (a tuple).
         vartheta_min, vartheta_max: range of check intervals.
         eps1, eps2, mu, g: the dynamic trigger's parameters (initial values for eps1, eps2 when
             they are trained).
@@ -65,7 +67,7 @@ class CertificateSettings:
         with_sector: stack the pointwise sector IQC on the off-by-one IQC.
     """
 
-    delta_rho: float = 0.1
+    delta_rho: float | tuple[float, ...] = 0.1
     vartheta_min: int = 1
     vartheta_max: int = 5
     eps1: float = 0.003
@@ -110,6 +112,8 @@ class CertifiedSettings:
         train_eps: also train eps1, eps2 (as ``log eps``).
         train_delta_rho: also train the region radius delta_rho (as ``log delta_rho``): the
             ellipse's bound ``|W_1j x| <= delta_rho`` against the sectors' looseness.
+        region_radii: ``"shared"`` (one delta_rho) or ``"per-neuron"`` (one ``p_bar_j`` per
+            first-layer neuron, trained each, from the shared start).
         retry_shrink: learning-rate factor after an SDP failure.
         max_retries: consecutive failures before giving up.
     """
@@ -124,6 +128,7 @@ class CertifiedSettings:
     term: str = "logdet"
     train_eps: bool = True
     train_delta_rho: bool = True
+    region_radii: str = "shared"
     retry_shrink: float = 0.5
     max_retries: int = 4
 
@@ -138,6 +143,9 @@ class CertifiedSettings:
         check_real("learning_rate", self.learning_rate, lo=0.0, strict_lo=True)
         check_real("settings_learning_rate", self.settings_learning_rate, lo=0.0)
         check_real("retry_shrink", self.retry_shrink, lo=0.0, hi=1.0, strict_lo=True)
+        if self.region_radii not in REGION_RADII:
+            raise SettingError(f"expected region_radii in {REGION_RADII}, got "
+                               f"{self.region_radii!r}")
         if self.term not in TERMS:
             raise SettingError(f"expected term in {TERMS}, got {self.term!r}")
         if isinstance(self.max_retries, bool) or not isinstance(self.max_retries, int) \
@@ -150,7 +158,8 @@ class TrainState(NamedTuple):
 
     Attributes:
         step: outer steps done.
-        theta: ``{"weights": [W_1, ...], "log_eps": (2,), "log_delta_rho": ()}`` (float64).
+        theta: ``{"weights": [W_1, ...], "log_eps": (2,), "log_delta_rho": () or (a_1,)}``
+            (float64).
         opt_state: Adam's state.
         lr_scale: the learning rate's factor (halved after each SDP failure).
         p1_weight: ``W`` of the tangent ``trace(W P_1)`` (the last certified ``P_1^-1``).
@@ -180,10 +189,23 @@ def initial_state(net: Network, cert: CertificateSettings,
     with jax.enable_x64(True):
         theta = {"weights": [jnp.asarray(w, jnp.float64) for w in net.weights],
                  "log_eps": jnp.log(jnp.asarray([cert.eps1, cert.eps2], jnp.float64)),
-                 "log_delta_rho": jnp.log(jnp.asarray(cert.delta_rho, jnp.float64))}
+                 "log_delta_rho": jnp.log(_radii(cert.delta_rho, net.widths[0],
+                                                 settings.region_radii))}
         opt_state = optax.scale_by_adam().init(theta)
     n = net.n
     return TrainState(0, theta, opt_state, 1.0, np.eye(n), theta, 0, 0, 1.0, math.nan)
+
+
+def _radii(delta_rho, a1: int, region_radii: str) -> jax.Array:
+    """The initial radii: a scalar (shared), or ``a1`` of them (per-neuron, from a shared or a
+    per-neuron ``delta_rho``)."""
+    radii = jnp.asarray(delta_rho, jnp.float64)
+    if region_radii == "shared":
+        if radii.ndim:
+            raise SettingError(f"expected one delta_rho for region_radii 'shared', got "
+                               f"{radii.size}; use region_radii 'per-neuron'")
+        return radii
+    return jnp.broadcast_to(radii, (a1,))
 
 
 def trained_settings(theta: dict, cert: CertificateSettings,
@@ -194,8 +216,9 @@ def trained_settings(theta: dict, cert: CertificateSettings,
         e = np.exp(np.asarray(theta["log_eps"], np.float64))
         out = dataclasses.replace(out, eps1=float(e[0]), eps2=float(e[1]))
     if settings.train_delta_rho:
-        out = dataclasses.replace(out, delta_rho=float(np.exp(np.asarray(theta["log_delta_rho"],
-                                                                         np.float64))))
+        radii = np.exp(np.asarray(theta["log_delta_rho"], np.float64))
+        out = dataclasses.replace(out, delta_rho=float(radii) if radii.ndim == 0
+                                  else tuple(float(r) for r in radii))
     return out
 
 

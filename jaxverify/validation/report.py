@@ -139,8 +139,8 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
     steps each; off by default: one NumPy simulation per example).
 
     The trigger comes from :func:`~jaxverify.certificates.schemes.trigger_from_certificate`, ``P = variables["P"]``,
-    ``P1`` its upper-left ``n x n`` block, ``p_bar = settings["delta_rho"]`` for every
-    first-layer neuron, ``phi = loop.plant.nu_bound``; the input limit ``net.u_max`` is
+    ``P1`` its upper-left ``n x n`` block, ``p_bar = settings["delta_rho"]`` (one radius for every
+    first-layer neuron, or one each), ``phi = loop.plant.nu_bound``; the input limit ``net.u_max`` is
     checked unless ``settings["saturation"] == "modelled"``. ``xi(0) = 0``, ``alpha(0) = 0``.
 
     Raises:
@@ -157,7 +157,7 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
                                      f"loop, got {P.shape}")
     if "n" in cert.settings and int(cert.settings["n"]) != n:
         raise CertificateFormatError(f"expected settings['n'] = {n}, got {cert.settings['n']}")
-    p_bar = float(need(cert.settings, "delta_rho", "settings", scheme))
+    p_bar = np.asarray(need(cert.settings, "delta_rho", "settings", scheme), np.float64)
     phi = loop.plant.nu_bound
     u_max = None if cert.settings.get("saturation") == "modelled" else net.u_max
     k_mc, k_f = jax.random.split(key)

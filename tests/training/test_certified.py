@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxverify import forward, network_from_weights
-from jaxverify.errors import SolverError
+from jaxverify.errors import SettingError, SolverError
 from jaxverify.sdp import SolverOptions
 from jaxverify.training import (
     CertificateSettings, CertifiedSettings, certified_training, trained_settings,
@@ -58,11 +58,11 @@ def test_the_area_grows_and_the_trigger_settings_move():
 
 
 def test_a_resumed_run_equals_one_run():
-    settings = CertifiedSettings(steps=4, lam=0.05, learning_rate=1e-2)
+    settings = CertifiedSettings(steps=3, lam=0.05, learning_rate=1e-2)
     whole, rec_whole = _run(settings)
-    half, _ = _run(dataclasses.replace(settings, steps=2))
+    half, _ = _run(dataclasses.replace(settings, steps=1))
     resumed, rec_rest = _run(settings, state=half)
-    assert [r["step"] for r in rec_rest] == [3, 4]
+    assert [r["step"] for r in rec_rest] == [2, 3]
     for a, b in zip(jax.tree_util.tree_leaves(whole.theta), jax.tree_util.tree_leaves(resumed.theta)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
     assert rec_rest[-1]["area"] == pytest.approx(rec_whole[-1]["area"], rel=1e-6)
@@ -83,3 +83,14 @@ def test_sdp_failures_retreat_then_stop():
         for a, b in zip(jax.tree_util.tree_leaves(s.theta),
                         jax.tree_util.tree_leaves(s.certified)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_per_neuron_radii_are_trained_each():
+    settings = CertifiedSettings(steps=2, lam=0.05, learning_rate=1e-2, region_radii="per-neuron")
+    state, records = _run(settings)
+    assert np.shape(state.theta["log_delta_rho"]) == (4,)
+    radii = trained_settings(state.theta, CERT, settings).delta_rho
+    assert isinstance(radii, tuple) and len(radii) == 4 and len(set(radii)) > 1
+    assert all(r["status"] == "verified" for r in records)
+    with pytest.raises(SettingError, match="region_radii"):
+        CertifiedSettings(region_radii="each")

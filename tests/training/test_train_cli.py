@@ -88,15 +88,56 @@ def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, m
     ([], "lam = 0.1\nlamda = 2\n", "--config"),
     ([], "steps = 'many'\n", "--steps"),
     ([], "lam = [1,\n", "--config"),
+    # refused before any work (each was accepted, or failed after the expert ran, or a traceback)
+    (["--steps", "0"], None, "--steps"),
+    (["--widths", "8,,8"], None, "--widths"),
+    (["--seed", "-1"], None, "--seed"),
+    (["--seed", "18446744073709551616"], None, "--seed"),
+    (["--vartheta-max", "100000"], None, "--vartheta-max"),
+    (["--horizon", "5000"], None, "--horizon"),
+    (["--mu", "1"], None, "--mu"),
+    (["--g", "1"], None, "--g"),
+    (["--xi-ratio", "nan"], None, "--xi-ratio"),
+    (["--mse-budget", "0"], None, "--mse-budget"),
+    (["--settings-learning-rate", "-1"], None, "--settings-learning-rate"),
+    (["--activation", "foo"], None, "--activation"),
+    (["--box", "inf,1"], None, "--box"),
+    (["--pareto-eps-scales", "0"], None, "--pareto-eps-scales"),
+    (["--pareto-xi-ratios", "-1"], None, "--pareto-xi-ratios"),
+    (["--init-weights", "{tmp}/missing"], None, "--init-weights"),
+    (["--init-weights", "{tmp}/text.txt"], None, "--init-weights"),
+    (["--init-weights", "{tmp}/w44.npz"], None, "--init-weights"),
+    (["--stage", "final", "--resume"], None, "--resume"),
+    (["--out", ""], None, "--out"),
+    (["--out", "{tmp}/text.txt"], None, "--out"),
+    (["--out", "{tmp}/text.txt/sub"], None, "--out"),
+    ([], "steps = 1.5\n", "--steps"),
+    ([], "steps = true\n", "--steps"),
+    ([], "steps = [6]\n", "--steps"),
+    ([], "steps = inf\n", "--steps"),
+    ([], "expert = ['mpc']\n", "--expert"),
+    ([], "widths = [[8], [8]]\n", "--widths"),
+    ([], "mu = nan\n", "--mu"),
+    ([], "seed = 18446744073709551616\n", "--seed"),
+    ([], "mse-floor = 1e-3\nmse_floor = 1e-3\n", "--config"),
+    ([], "quick = true\n", "--config"),
+    ([], b"\xff\xfe\x00", "--config"),
 ])
 def test_bad_input_is_one_line_naming_the_flag(tmp_path, capsys, argv, config, flag):
+    import numpy as np
+
+    (tmp_path / "text.txt").write_text("not weights\n")
+    np.savez(tmp_path / "w44.npz", W1=np.ones((4, 2)), W2=np.ones((4, 4)), W3=np.ones((1, 4)))
+    argv = [a.format(tmp=tmp_path) for a in argv]
     if config is not None:
-        (tmp_path / "train.toml").write_text(config)
-        argv = [*argv, "--config", str(tmp_path / "train.toml")]
+        toml = tmp_path / "train.toml"
+        toml.write_bytes(config) if isinstance(config, bytes) else toml.write_text(config)
+        argv = [*argv, "--config", str(toml)]
     code, _, err = run_cli(capsys, "train", "--quick", "--out", str(tmp_path / "out"), *argv)
     assert code == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and flag in lines[0], err
+    assert not (tmp_path / "out").exists()  # refused before any work: nothing made
 
 
 def test_init_weights_of_other_widths_are_refused(quick_run, tmp_path, capsys):
