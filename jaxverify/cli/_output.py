@@ -20,7 +20,7 @@ from jaxverify._progress import ProgressLine
 from jaxverify.cli._common import EXIT_INTERRUPTED, CLIError
 
 __all__ = ["PLOT_SUFFIXES", "JsonLinesSink", "ProgressLine", "check_output_path", "interrupted",
-           "run_with_outputs", "write_json_atomic"]
+           "run_with_outputs", "save_weights_atomic", "write_json_atomic"]
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 """The figure formats of ``--plot``."""
@@ -188,3 +188,30 @@ def run_with_outputs(name: str, args, body) -> int:
     except KeyboardInterrupt:
         return interrupted(f"{name} stopped before it finished")
 
+
+def save_weights_atomic(net, path: Path) -> None:
+    """:func:`~jaxverify.network.save_weights` to a directory (or ``.npz``) that replaces
+    ``path`` whole: no file of an earlier network (a ``W3.csv`` of a deeper one) survives, and
+    an interrupted save leaves the earlier directory as it was."""
+    import shutil
+
+    from jaxverify.network import save_weights
+
+    if path.suffix == ".npz":
+        tmp = path.with_name(path.name + ".tmp.npz")
+        save_weights(net, tmp)
+        tmp.replace(path)
+        return
+    tmp = Path(tempfile.mkdtemp(prefix=path.name + ".tmp-", dir=path.parent))
+    try:
+        save_weights(net, tmp)
+        old = None
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=path.name + ".old-", dir=path.parent))
+            path.replace(old / path.name)
+        tmp.replace(path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)

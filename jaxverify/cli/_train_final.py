@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxverify.cli._common import CLIError
-from jaxverify.cli._output import write_json_atomic
+from jaxverify.cli._output import save_weights_atomic, write_json_atomic
 
 FINAL_OUTPUTS = ("certificate.json", "certificate_imitation.json", "validation.json",
                  "pareto.json", "summary.json", "ellipses.png", "pareto.png", "training.png")
@@ -101,7 +101,6 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop) 
     import jax
     import jax.numpy as jnp
 
-    from jaxverify.cli.train import save_weights_atomic
     from jaxverify.plots import plot_pareto, plot_training, plot_validation, save_figure
     from jaxverify.training import (
         certify,

@@ -43,7 +43,7 @@ from jaxverify.cli._common import (
     check_number,
     exit_codes_epilog,
 )
-from jaxverify.cli._output import interrupted, write_json_atomic
+from jaxverify.cli._output import interrupted, save_weights_atomic, write_json_atomic
 
 STAGES = ("expert", "imitate", "certified", "final")
 MAX_SEED = 2**32 - 1
@@ -510,34 +510,6 @@ def _init_network(cfg: dict):
     if net.has_bias and any(np.any(np.asarray(b) != 0) for b in net.biases):
         raise CLIError("--init-weights", f"expected a bias-free network, got biases in {path}")
     return net
-
-
-def save_weights_atomic(net, path: Path) -> None:
-    """:func:`~jaxverify.network.save_weights` to a directory (or ``.npz``) that replaces
-    ``path`` whole: no file of an earlier network (a ``W3.csv`` of a deeper one) survives, and
-    an interrupted save leaves the earlier directory as it was."""
-    import shutil
-
-    from jaxverify.network import save_weights
-
-    if path.suffix == ".npz":
-        tmp = path.with_name(path.name + ".tmp.npz")
-        save_weights(net, tmp)
-        tmp.replace(path)
-        return
-    tmp = Path(tempfile.mkdtemp(prefix=path.name + ".tmp-", dir=path.parent))
-    try:
-        save_weights(net, tmp)
-        old = None
-        if path.exists():
-            old = Path(tempfile.mkdtemp(prefix=path.name + ".old-", dir=path.parent))
-            path.replace(old / path.name)
-        tmp.replace(path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _imitate(cfg: dict, out: Path, stop: _Interrupts) -> None:
