@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxverify.certificates.event_triggered import certify_event_triggered
 from jaxverify.certificates.result import Certificate
-from jaxverify.certificates.schemes import trigger_from_certificate
+from jaxverify.certificates.schemes import loop_from_settings, trigger_from_certificate
 from jaxverify.certificates.search import RoASearch, largest_certified_roa
 from jaxverify.errors import SettingError
 from jaxverify.network import Network
@@ -74,7 +74,7 @@ def transmissions(cert: Certificate, net: Network, *, key, states: int = 64,
     if not cert.verified or cert.scheme != "event_triggered":
         raise SettingError(f"expected a verified event-triggered certificate, got "
                            f"{cert.scheme} {cert.status.value}")
-    loop = CertificateSettings(phi=cert.settings["phi"]).loop()
+    loop = loop_from_settings(cert.settings)
     _, trigger, varthetas = trigger_from_certificate(cert, loop)
     P1 = np.asarray(cert.variables["P"], np.float64)[:loop.n, :loop.n]
     x0s = unit_ball(key, loop.n, states, boundary_fraction) @ chol_factor(P1).T
