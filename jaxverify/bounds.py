@@ -266,9 +266,10 @@ class NetworkSectors:
 
 def network_sectors(
     net: Network, interval: Interval, start: str = "state", radius_rule: str = "sound",
-    centre: Sequence | None = None,
+    centre: Sequence | None = None, bounds: str = "ibp",
 ) -> NetworkSectors:
-    """IBP (:func:`ibp`) then :func:`local_sector` for every hidden layer (and saturation).
+    """IBP (:func:`ibp`) or :func:`crown`, then :func:`local_sector` for every hidden layer
+    (and saturation).
 
     Args:
         net: the network of (dnn).
@@ -277,13 +278,27 @@ def network_sectors(
         radius_rule: ``"sound"`` or ``"paper"`` (unsound; see :func:`ibp`).
         centre: the equilibrium pre-activations ``(p_1*, ..., p_{l+1}*)``; default
             ``preactivations(net, 0)``, the values at ``x* = 0`` (all 0 for bias-free nets).
+        bounds: ``"ibp"`` or ``"crown"`` (:data:`BOUNDS_METHODS`); ``"crown"`` needs
+            ``start="preactivation"``, a box ``[-p_bar, p_bar]`` (the region
+            ``|W_1 x| <= p_bar``), the sound radius rule and a bias-free network.
 
     Returns:
         A :class:`NetworkSectors`; ``output_rho, output_sigma`` are set when ``net.u_max``
         is, from the output interval with ``saturation(u_max)`` (e.g. ``[u_max/u_bar, 1]``
         around 0 on ``|p| <= u_bar``, ``u_bar > u_max``).
     """
-    intervals = ibp(net, interval, start=start, radius_rule=radius_rule)
+    _check_choice("bounds", bounds, BOUNDS_METHODS)
+    if bounds == "crown":
+        if start != "preactivation" or radius_rule != "sound":
+            raise SettingError(f"expected start='preactivation' and radius_rule='sound' for "
+                               f"bounds='crown', got {start!r}, {radius_rule!r}")
+        if is_concrete(interval.lower) and not np.array_equal(np.asarray(interval.lower),
+                                                              -np.asarray(interval.upper)):
+            raise SettingError("expected a box [-p_bar, p_bar] for bounds='crown' (the region "
+                               "|W1 x| <= p_bar), got an asymmetric interval")
+        intervals = crown_jit(net, interval.upper)
+    else:
+        intervals = ibp(net, interval, start=start, radius_rule=radius_rule)
     if centre is None:
         centre = preactivations(net, jnp.zeros(net.n, net.weights[0].dtype))  # x* = 0
     centre = tuple(centre)
@@ -297,3 +312,178 @@ def network_sectors(
     if net.u_max is not None:
         out_rho, out_sigma = local_sector(saturation(net.u_max), intervals[-1], centre[-1])
     return NetworkSectors(intervals, rho, sigma, out_rho, out_sigma, centre)
+
+
+# ---- linear relaxation (CROWN-style) over the region polytope ------------------------------------
+
+BOUNDS_METHODS = ("ibp", "crown")
+"""How :func:`network_sectors` bounds the pre-activations: interval bound propagation, or the
+backward linear relaxation :func:`crown` over the region polytope (intersected with IBP)."""
+MAX_SUBSETS = 200_000
+"""The most ``n``-row subsets of ``W_1`` :func:`polytope_max` enumerates; beyond this
+:func:`crown` bounds over the pre-activation box instead of the polytope."""
+# Offsets and polytope maxima are widened by this many eps (relative to the magnitudes
+# involved): it covers the rounding of the closed forms and of the bisection's last bracket.
+ROUNDING_SLACK_EPS = 64.0
+_BISECTION_STEPS = 64
+
+
+def _subsets(rows: int, n: int) -> np.ndarray:
+    from itertools import combinations
+    return np.array(list(combinations(range(rows), n)), dtype=np.int32).reshape(-1, n)
+
+
+def _subset_count(rows: int, n: int) -> int:
+    from math import comb
+    return comb(rows, n)
+
+
+def polytope_max(C, W1, p_bar):
+    """Upper bounds on ``max C_r x`` over the polytope ``|W_1 x| <= p_bar`` (one per row of ``C``).
+
+    LP duality: for ``n`` rows ``S`` of ``W_1`` with ``W_S`` invertible, ``C_r x = y^T W_S x``
+    with ``y = W_S^{-T} C_r``, so ``C_r x <= |y|^T p_bar_S`` on the polytope; the minimum over
+    all ``S`` is the LP's optimal value (a basic optimal dual solution has ``n`` non-zeros).
+    Nearly singular subsets are skipped (they give no finite bound); the result is widened by
+    a few eps for rounding. ``inf`` where no subset is invertible (the polytope is unbounded).
+
+    Args:
+        C: ``(r, n)`` directions. W1: ``(a_1, n)``. p_bar: ``(a_1,)`` positive radii.
+
+    Raises:
+        SettingError: more than :data:`MAX_SUBSETS` subsets.
+    """
+    W1 = jnp.asarray(W1)
+    a1, n = W1.shape
+    if _subset_count(a1, n) > MAX_SUBSETS:
+        raise SettingError(f"expected at most {MAX_SUBSETS} subsets of {n} rows of W1, got "
+                           f"C({a1}, {n}) = {_subset_count(a1, n)}; bound over the box instead")
+    dtype = jnp.result_type(C, W1, p_bar)
+    C, W1 = jnp.asarray(C, dtype), W1.astype(dtype)
+    p_bar = jnp.broadcast_to(jnp.asarray(p_bar, dtype), (a1,))
+    S = _subsets(a1, n)
+    WS = W1[S]  # (K, n, n)
+    scale = jnp.prod(jnp.linalg.norm(WS, axis=-1), axis=-1)
+    det = jnp.linalg.det(WS)
+    ok = jnp.abs(det) > 1e-10 * scale
+    WS_safe = jnp.where(ok[:, None, None], WS, jnp.eye(n, dtype=dtype))
+    Y = jnp.einsum("rn,knm->krm", C, jnp.linalg.inv(WS_safe))  # C W_S^{-1}
+    vals = jnp.einsum("krm,km->kr", jnp.abs(Y), p_bar[S])
+    vals = jnp.where(ok[:, None], vals, jnp.inf)
+    best = jnp.min(vals, axis=0)
+    eps = jnp.finfo(dtype).eps
+    return best + ROUNDING_SLACK_EPS * eps * (1.0 + jnp.abs(best))
+
+
+def _bisect_root(f, a, b):
+    """A point of ``[a, b]`` where the non-increasing ``f`` changes sign (an end if it does not)."""
+    def step(_, ab):
+        lo, hi = ab
+        mid = (lo + hi) / 2
+        pos = f(mid) > 0
+        return jnp.where(pos, mid, lo), jnp.where(pos, hi, mid)
+    lo, hi = jax.lax.fori_loop(0, _BISECTION_STEPS, step, (a, b))
+    return jnp.where(f(a) <= 0, a, jnp.where(f(b) > 0, b, (lo + hi) / 2))
+
+
+def linear_relaxation(activation, interval: Interval):
+    """Parallel linear bounds ``s p + b_lower <= phi(p) <= s p + b_upper`` on the interval.
+
+    ``s`` is the chord slope (``phi'(l)`` on a degenerate interval); the offsets are the exact
+    minimum and maximum of ``g(p) = phi(p) - s p`` on ``[l, u]``: at the ends, at 0 (a kink of
+    the convex shapes) or where ``phi'(p) = s``, which a bisection finds on each side of 0
+    (``phi'`` is monotone there for both shapes; by the envelope theorem the gradient treats
+    that point as fixed). Widened by a few eps for rounding.
+
+    Returns:
+        ``(s, b_lower, b_upper)``, each of the interval's shape.
+    """
+    act = _as_activation(activation)
+    lo, hi = interval.lower, interval.upper
+    width = hi - lo
+    eps = jnp.finfo(jnp.result_type(lo)).eps
+    flat = width <= jnp.sqrt(eps) * (1 + jnp.abs(lo) + jnp.abs(hi))
+    s = jnp.where(flat, act.derivative(lo),
+                  (act.fn(hi) - act.fn(lo)) / jnp.where(flat, 1.0, width))
+    zero = jnp.zeros_like(lo)
+    s_fixed = jax.lax.stop_gradient(s)
+    lo_c, hi_c = jax.lax.stop_gradient(lo), jax.lax.stop_gradient(hi)
+    # phi' - s: non-decreasing on p <= 0 (bell and convex), non-increasing on p >= 0 (bell)
+    neg = _bisect_root(lambda p: s_fixed - act.derivative(p), jnp.minimum(lo_c, zero),
+                       jnp.minimum(hi_c, zero))
+    pos = _bisect_root(lambda p: act.derivative(p) - s_fixed, jnp.maximum(lo_c, zero),
+                       jnp.maximum(hi_c, zero))
+    points = [lo, hi, jnp.clip(zero, lo, hi), jnp.clip(neg, lo, hi), jnp.clip(pos, lo, hi)]
+    g = jnp.stack([act.fn(p) - s * p for p in points])
+    slack = ROUNDING_SLACK_EPS * eps * (1 + jnp.abs(lo) + jnp.abs(hi))
+    return s, jnp.min(g, axis=0) - slack, jnp.max(g, axis=0) + slack
+
+
+def crown(net: Network, p_bar, domain: str = "polytope") -> tuple[Interval, ...]:
+    """Pre-activation intervals over the region ``|W_1 x| <= p_bar`` by a backward linear
+    relaxation (CROWN, Zhang et al. 2018, "Efficient neural network robustness certification
+    with general activation functions", Sec. 3), intersected layer by layer with IBP.
+
+    Each hidden activation is replaced by :func:`linear_relaxation` on its interval; the bound
+    of ``p_k`` is then linear in ``x`` (``domain="polytope"``, minimised over the region
+    polytope exactly by :func:`polytope_max`) or in ``p_1`` (``domain="box"``, over the box
+    ``[-p_bar, p_bar]``, used when ``W_1`` has too many row subsets). Never wider than
+    :func:`ibp` from the same box; the polytope also keeps the correlation between neurons
+    that IBP's box loses (``p_1 = W_1 x`` spans only ``n`` dimensions).
+
+    Args:
+        net: a bias-free network (centres ``p* = 0``).
+        p_bar: ``(a_1,)`` or scalar positive radii.
+        domain: ``"polytope"`` or ``"box"``.
+
+    Returns:
+        ``len(net.weights)`` intervals ``p_1, ..., p_{l+1}``, as :func:`ibp` with
+        ``start="preactivation"``.
+    """
+    _check_choice("domain", domain, ("polytope", "box"))
+    if net.has_bias:
+        raise SettingError("expected a bias-free network for crown, got non-zero biases")
+    W = net.weights
+    a1, n = W[0].shape
+    dtype = jnp.result_type(W[0], p_bar)
+    p_bar = jnp.broadcast_to(jnp.asarray(p_bar, dtype), (a1,))
+    if domain == "polytope" and _subset_count(a1, n) > MAX_SUBSETS:
+        domain = "box"
+    W1 = jnp.asarray(W[0], dtype)
+
+    def maximise(coef_p1):  # max of coef_p1 @ p1 over the region, per row
+        if domain == "box":
+            return jnp.abs(coef_p1) @ p_bar
+        return jnp.minimum(polytope_max(coef_p1 @ W1, W1, p_bar), jnp.abs(coef_p1) @ p_bar)
+
+    eye = jnp.eye(a1, dtype=dtype)
+    first = Interval(jnp.maximum(-maximise(-eye), -p_bar), jnp.minimum(maximise(eye), p_bar))
+    out = [first]
+    act = get_activation(net.activation)
+    relax = [linear_relaxation(act, first)]
+    for k in range(1, len(W)):
+        Wk = jnp.asarray(W[k], dtype)
+        prev = out[-1]
+        c, r = (act.fn(prev.lower) + act.fn(prev.upper)) / 2, (act.fn(prev.upper)
+                                                                - act.fn(prev.lower)) / 2
+        ibp_lo, ibp_hi = Wk @ c - jnp.abs(Wk) @ r, Wk @ c + jnp.abs(Wk) @ r
+        bounds = []
+        for sign in (1.0, -1.0):  # lower bound of sign * p_k
+            lam, off = sign * Wk, jnp.zeros(Wk.shape[0], dtype)
+            for j in range(k - 1, -1, -1):
+                s, b_lo, b_hi = relax[j]
+                off = off + jnp.maximum(lam, 0) @ b_lo + jnp.minimum(lam, 0) @ b_hi
+                lam = lam * s  # coefficients on p_{j+1}
+                if j > 0:
+                    lam = lam @ jnp.asarray(W[j], dtype)
+            bounds.append(off - maximise(-lam))
+        lower = jnp.maximum(bounds[0], ibp_lo)
+        upper = jnp.minimum(-bounds[1], ibp_hi)
+        out.append(Interval(lower, jnp.maximum(upper, lower)))
+        if k < len(W) - 1:
+            relax.append(linear_relaxation(act, out[-1]))
+    return tuple(out)
+
+
+crown_jit = jax.jit(crown, static_argnames="domain")
+""":func:`crown`, compiled once per network shape (it runs a bisection per neuron)."""

@@ -39,6 +39,13 @@ CASES = [
     ("sim-umax-negative", [*SIM, "--umax", "-1"], EXIT_USAGE, "or 0 for none, got -1"),
     ("sim-umax-0-is-none", [*SIM, "--umax", "0"], EXIT_OK, "converged"),
     ("cert-umax-nan", [*CERT, "--umax", "nan"], EXIT_USAGE, "--umax: expected a finite number > 0"),
+    # issue 11: bounds and region radii flags
+    ("cert-crown-paper", [*CERT, "--profile", "paper", "--bounds", "crown"], EXIT_USAGE,
+     "--bounds: expected ibp with --profile paper"),
+    ("cert-radii-rounds-0", [*CERT, "--region-radii", "per-neuron", "--radii-rounds", "0"],
+     EXIT_USAGE, "--radii-rounds: expected an integer in [1, 10], got 0"),
+    ("cert-per-neuron-grid", [*CERT, "--region-radii", "per-neuron", "--grid", "eps1=0.1,0.2"],
+     EXIT_USAGE, "--region-radii: per-neuron radii refine one point"),
     # 3. --converge-tol: finite > 0
     ("sim-converge-tol-negative", [*SIM, "--converge-tol", "-1"], EXIT_USAGE,
      "--converge-tol: expected a finite number > 0, got -1"),

@@ -13,7 +13,10 @@ from jaxverify.certificates.result import Certificate, Ellipsoid, certificate_su
 from jaxverify.certificates.schemes import (
     CERTIFY, SCHEMES, filter_profile, loop_from_settings, scheme_of, trigger_from_certificate,
 )
-from jaxverify.certificates.search import RoASearch, largest_certified_roa
+from jaxverify.certificates.search import (
+    RadiiRefinement, RoASearch, largest_certified_roa, refine_region_radii,
+    region_radii_from_ellipsoid,
+)
 from jaxverify.certificates.self_triggered import build_self_triggered, certify_self_triggered
 from jaxverify.certificates.time_triggered import build_time_triggered, certify_time_triggered
 from jaxverify.sdp import LMI, SolveResult, SolverOptions, Status, VariableSpec, solve
@@ -23,7 +26,8 @@ __all__ = [
     "build_event_triggered", "certify_event_triggered", "logdet_mm", "minimise_weighted_trace",
     "solve_problem", "Problem", "Certificate", "Ellipsoid", "certificate_summary", "CERTIFY",
     "SCHEMES", "filter_profile", "loop_from_settings", "scheme_of", "trigger_from_certificate",
-    "RoASearch", "largest_certified_roa", "build_self_triggered", "certify_self_triggered",
+    "RadiiRefinement", "RoASearch", "largest_certified_roa", "refine_region_radii",
+    "region_radii_from_ellipsoid", "build_self_triggered", "certify_self_triggered",
     "build_time_triggered", "certify_time_triggered", "LMI", "SolveResult", "SolverOptions",
     "Status", "VariableSpec", "solve",
 ]

@@ -161,9 +161,10 @@ def rebuild_problem(cert: Certificate, net, loop=None):
         if key in kwargs and isinstance(kwargs[key], float) and kwargs[key].is_integer():
             kwargs[key] = int(kwargs[key])
     loop = loop_from_settings(st) if loop is None else loop
+    # files written before bounds were a setting used IBP
     return BUILD[scheme](loop, net, profile=cert.profile, objective=st.get("objective", "trace"),
                          saturation=st.get("saturation_mode", "model"),
-                         options=SolverOptions(), **kwargs)
+                         bounds=st.get("bounds", "ibp"), options=SolverOptions(), **kwargs)
 
 
 def check_certificate(cert: Certificate, net, *, loop=None,

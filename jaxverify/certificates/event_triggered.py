@@ -30,7 +30,8 @@ __all__ = ["build_event_triggered", "certify_event_triggered"]
 def build_event_triggered(
     loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
     mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
-    sectors=None, weights_path=None, xi_ratio=None,
+    sectors=None, weights_path=None,
+    bounds=None, xi_ratio=None,
 ):
     """Assembles Theorem 1's SDP as a :class:`~jaxverify.certificates.problem.Problem`.
 
@@ -55,7 +56,7 @@ def build_event_triggered(
         raise SettingError(f"expected 1 - mu - 1/g >= 0 (Theorem 1), got mu = {mu_:g}, g = {g_:g}"
                            f" (1 - mu - 1/g = {1.0 - mu_ - 1.0 / g_:.3g})")
     su = setup(loop, net, Theorem1Structure, delta_rho=dr, delta_sigma=ds, profile=profile,
-                   saturation=saturation, sectors=sectors)
+                   saturation=saturation, sectors=sectors, bounds=bounds)
     struct, model, weights, rho, sigma = su.struct, su.model, su.weights, su.rho, su.sigma
     reasons = list(su.reasons)
     varthetas = (vt_l, vt_u) if profile == "sound" else (vt_u,)
@@ -92,7 +93,8 @@ def build_event_triggered(
 def certify_event_triggered(
     loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
     mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
-    sectors=None, weights_path=None, xi_ratio=None,
+    sectors=None, weights_path=None,
+    bounds=None, xi_ratio=None,
 ):
     """Theorem 1: an ellipsoidal inner approximation of the RoA and the trigger matrices Xi_1, Xi_2.
 
@@ -117,6 +119,10 @@ def certify_event_triggered(
         saturation: ``"model"`` (sound profile: ``sat`` as one more sector-bounded layer) or
             ``"ignore"`` (listed as a reason).
         sectors: ``(rho, sigma)`` overriding the computed sectors (e.g. negative controls).
+        bounds: ``"ibp"``, ``"crown"`` (sound profile) or None (``"crown"`` for the sound
+            profile, ``"ibp"`` for the paper's): how the pre-activation intervals behind the
+            local sectors and the output bound are computed
+            (:func:`~jaxverify.certificates.problem.network_model`).
         weights_path: recorded in ``settings["weights"]``.
         xi_ratio: if set, also impose ``Xi_1 >= xi_ratio Xi_2``
             (:func:`~jaxverify.certificates.problem.xi_ratio_lmis`): without it the trace
@@ -135,5 +141,5 @@ def certify_event_triggered(
             loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, vartheta_min=vartheta_min,
             vartheta_max=vartheta_max, eps1=eps1, eps2=eps2, mu=mu, g=g, profile=profile,
             objective=objective, options=options, saturation=saturation, sectors=sectors,
-            weights_path=weights_path, xi_ratio=xi_ratio)
+            bounds=bounds, weights_path=weights_path, xi_ratio=xi_ratio)
         return solve_problem(problem, objective, options)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxverify._pytree import is_concrete
-from jaxverify.bounds import Interval, network_sectors
+from jaxverify.bounds import BOUNDS_METHODS, Interval, network_sectors
 from jaxverify.certificates.structure import PROFILES, LoopStructure
 from jaxverify.certificates.validity import iqc_check
 from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
@@ -156,15 +156,33 @@ class NetworkModel:
     info: dict
 
 
+def resolve_bounds(bounds: str | None, profile: str) -> str:
+    """The bounds method used: ``bounds``, or by default ``"crown"`` (sound profile: never wider
+    than IBP) and ``"ibp"`` (paper profile, as the paper's code).
+
+    Raises:
+        SettingError: ``bounds`` unknown, or not ``"ibp"`` with the paper profile.
+    """
+    if bounds is None:
+        return "crown" if profile == "sound" else "ibp"
+    if bounds not in BOUNDS_METHODS:
+        raise SettingError(f"expected bounds in {BOUNDS_METHODS}, got {bounds!r}")
+    if bounds != "ibp" and profile != "sound":
+        raise SettingError(f"expected bounds='ibp' with profile={profile!r} (the paper profile "
+                           f"reproduces the paper's IBP), got bounds={bounds!r}")
+    return bounds
+
+
 def _facts(x) -> list | None:
     """``x`` as a JSON-able list when concrete, None under a JAX trace."""
     return np.asarray(x, np.float64).tolist() if is_concrete(x) else None
 
 
 def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, profile: str,
-                  saturation: str = "model",
-                  sectors: tuple[Any, Any] | None = None) -> NetworkModel:
-    """IBP over ``p_1 in [-delta_rho, delta_rho]`` (``p* = 0``) and the local sectors.
+                  saturation: str = "model", sectors: tuple[Any, Any] | None = None,
+                  bounds: str | None = None) -> NetworkModel:
+    """IBP over ``p_1 in [-delta_rho, delta_rho]`` (``p* = 0``), or CROWN over the region
+    ``|W_1 x| <= delta_rho`` (``bounds="crown"``, sound profile only), and the local sectors.
 
     Sound profile: sigma from the activation; a ``delta_sigma`` above it is used (a wider
     sector), one below raises. The saturation, if ``net.u_max`` is set and
@@ -181,10 +199,16 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
         sectors: ``(rho, sigma)`` for every modelled neuron, replacing the computed ones (tests,
             negative controls). Sound iff they contain the computed sectors.
 
+        bounds: ``"ibp"``, ``"crown"`` (:func:`jaxverify.bounds.crown`: never wider than IBP,
+            sound profile only) or None: ``"crown"`` for the sound profile, ``"ibp"`` for the
+            paper's (:func:`resolve_bounds`).
+
     Raises:
-        SettingError: A network with biases. UnsoundSettingError: ``delta_sigma`` too small
+        SettingError: A network with biases, an unknown ``bounds``, or ``bounds="crown"`` with
+            the paper profile. UnsoundSettingError: ``delta_sigma`` too small
             (sound profile). ShapeError: ``sectors`` of the wrong length.
     """
+    bounds = resolve_bounds(bounds, profile)
     if net.has_bias:
         raise SettingError("expected a bias-free network (Section 3.2: p* = 0 at x* = 0), "
                            "got non-zero biases")
@@ -195,7 +219,7 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
                          f"neuron), got {np.shape(delta_rho)[0]}")
     radii = jnp.broadcast_to(jnp.asarray(delta_rho, dtype), (a1,))
     box = Interval(-radii, radii)
-    ns = network_sectors(net, box, start="preactivation", radius_rule=profile)
+    ns = network_sectors(net, box, start="preactivation", radius_rule=profile, bounds=bounds)
     rho_h, sigma_true = ns.rho.astype(dtype), ns.sigma.astype(dtype)
     out = ns.intervals[-1]
     u_bar = jnp.maximum(jnp.abs(out.lower), jnp.abs(out.upper)).astype(dtype)
@@ -251,7 +275,7 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
         rho, sigma = rho_o, sigma_o
         info["sectors"] = "caller"
     u_bound = u_bar if net.u_max is None else jnp.minimum(u_bar, net.u_max)
-    info.update(saturation=mode, u_bound=_facts(u_bound), a=int(rho.size),
+    info.update(saturation=mode, u_bound=_facts(u_bound), a=int(rho.size), bounds=bounds,
                 preactivation_intervals=[[_facts(box.lower), _facts(box.upper)]
                                          for box in ns.intervals],
                 rho=_facts(rho), sigma=_facts(sigma))
@@ -284,12 +308,12 @@ class Setup:
 
 def setup(loop: Any, net: Any, structure: type[LoopStructure], *, delta_rho: float,
           delta_sigma: float | None, profile: str, saturation: str = "model",
-          sectors: tuple[Any, Any] | None = None) -> Setup:
+          sectors: tuple[Any, Any] | None = None, bounds: str | None = None) -> Setup:
     """:func:`check_sizes`, :func:`network_model`, the scheme's ``structure`` (a
     :class:`~jaxverify.certificates.structure.LoopStructure` class) and :func:`iqc_check`."""
     check_sizes(loop, net)
     model = network_model(net, delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
-                          saturation=saturation, sectors=sectors)
+                          saturation=saturation, sectors=sectors, bounds=bounds)
     iqc_info, iqc_reasons = iqc_check(loop)
     return Setup(model, structure.from_loop(loop, model.weights),
                  tuple(jnp.asarray(w) for w in model.weights), jnp.asarray(model.rho),

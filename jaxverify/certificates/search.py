@@ -98,3 +98,60 @@ def largest_certified_roa(certify_fn: Callable[[float], Certificate], lo: float,
     best = max(verified, key=lambda xc: xc[1].ellipsoid.volume, default=(None, None))[1]
     feasible_max = max((x for x, _ in verified), default=None)
     return RoASearch(best, tuple(trace), max(b - a, boundary_width), feasible_max)
+
+
+def region_radii_from_ellipsoid(W1, P1, top: float) -> np.ndarray:
+    """Per-neuron region radii shaped by an ellipsoid ``x^T P1 x <= 1``: its extent
+    ``e_j = sqrt(W_{1,j} P1^{-1} W_{1,j}^T)`` along each first-layer row, scaled so that the
+    largest is ``top`` (rows the ellipsoid did not touch get radii, and sectors, as tight as
+    its shape allows)."""
+    W1 = np.asarray(W1, np.float64)
+    extent = np.sqrt(np.einsum("ij,jk,ik->i", W1, np.linalg.inv(np.asarray(P1, np.float64)), W1))
+    return extent * (float(top) / float(np.max(extent)))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RadiiRefinement:
+    """Outcome of :func:`refine_region_radii`.
+
+    Attributes:
+        best: the verified certificate of largest volume (shared or per-neuron), or None.
+        certificates: every certificate, in order (round 0: the shared ``delta_rho``).
+        trace: per round ``round, radii_min, radii_max, status, verified, volume``.
+    """
+
+    best: Certificate | None
+    certificates: tuple[Certificate, ...]
+    trace: tuple[dict, ...]
+
+
+def refine_region_radii(certify_fn: Callable[[object], Certificate], W1, delta_rho,
+                        rounds: int = 2) -> RadiiRefinement:
+    """Alternate solve -> radii from the ellipsoid (:func:`region_radii_from_ellipsoid`, the
+    largest kept at ``max(delta_rho)``) -> re-solve, ``rounds`` times after the first solve
+    at ``delta_rho``; stops at the first round that does not verify. Every certificate is
+    checked by ``certify_fn`` as any other.
+
+    Args:
+        certify_fn: radii (a number or one per first-layer neuron) -> Certificate.
+        W1: first-layer weights ``(a_1, n)``.
+        delta_rho: the first solve's radii (a number or ``(a_1,)``).
+        rounds: re-solves after the first (an int >= 0).
+    """
+    if isinstance(rounds, bool) or not isinstance(rounds, (int, np.integer)) or rounds < 0:
+        raise SettingError(f"expected rounds an integer >= 0, got {rounds!r}")
+    top = float(np.max(delta_rho))
+    radii, certs, trace = delta_rho, [], []
+    for k in range(int(rounds) + 1):
+        cert = certify_fn(radii)
+        certs.append(cert)
+        vol = cert.ellipsoid.volume if cert.verified and cert.ellipsoid is not None else 0.0
+        trace.append({"round": k, "radii_min": float(np.min(radii)),
+                      "radii_max": float(np.max(radii)), "status": cert.status.value,
+                      "verified": cert.verified, "volume": vol})
+        if not (cert.verified and cert.ellipsoid is not None):
+            break
+        radii = region_radii_from_ellipsoid(W1, cert.ellipsoid.P1, top)
+    verified = [c for c in certs if c.verified and c.ellipsoid is not None]
+    best = max(verified, key=lambda c: c.ellipsoid.volume, default=None)
+    return RadiiRefinement(best, tuple(certs), tuple(trace))

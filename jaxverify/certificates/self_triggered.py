@@ -85,6 +85,7 @@ _PAPER_REASONS = (
 def build_self_triggered(
     loop, net, *, delta_rho, delta_sigma=None, eps1=0.8, eps2=0.6, s_max=10, profile="sound",
     objective="trace", options=None, saturation="model", sectors=None, weights_path=None,
+    bounds=None,
     xi_ratio=None,
 ):
     """Assembles Theorem 2's SDP as a :class:`~jaxverify.certificates.problem.Problem`.
@@ -103,7 +104,7 @@ def build_self_triggered(
     e1 = check_real("eps1", eps1, lo=0.0, hi=1.0)
     e2 = check_real("eps2", eps2, lo=0.0, hi=1.0)
     su = setup(loop, net, Theorem2Structure, delta_rho=dr, delta_sigma=ds, profile=profile,
-                   saturation=saturation, sectors=sectors)
+                   saturation=saturation, sectors=sectors, bounds=bounds)
     model, weights, rho, sigma, iqc_info = su.model, su.weights, su.rho, su.sigma, su.iqc_info
     struct = su.struct
     check_lmi_settings(rho, sigma, e1, e2, eps_tag="(st2)", interval=s_bar,
@@ -144,6 +145,7 @@ def build_self_triggered(
 def certify_self_triggered(
     loop, net, *, delta_rho, delta_sigma=None, eps1=0.8, eps2=0.6, s_max=10, profile="sound",
     objective="trace", options=None, saturation="model", sectors=None, weights_path=None,
+    bounds=None,
     xi_ratio=None,
 ):
     """Theorem 2: an ellipsoidal inner approximation of the RoA and the trigger matrices
@@ -172,6 +174,8 @@ def certify_self_triggered(
         saturation: ``"model"`` (sound profile: ``sat`` as one more sector-bounded layer) or
             ``"ignore"`` (listed as a reason).
         sectors: ``(rho, sigma)`` overriding the computed sectors (tests, negative controls).
+        bounds: ``"ibp"``, ``"crown"`` or None, as for
+            :func:`~jaxverify.certificates.event_triggered.certify_event_triggered`.
         weights_path: recorded in ``settings["weights"]``.
         xi_ratio: if set, also impose ``Xi-check_1 >= xi_ratio Xi-check_2``
             (:func:`~jaxverify.certificates.problem.xi_ratio_lmis`). Without it the sound
@@ -191,5 +195,6 @@ def certify_self_triggered(
         problem = build_self_triggered(
             loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, eps1=eps1, eps2=eps2,
             s_max=s_max, profile=profile, objective=objective, options=options,
-            saturation=saturation, sectors=sectors, weights_path=weights_path, xi_ratio=xi_ratio)
+            saturation=saturation, sectors=sectors,
+            bounds=bounds, weights_path=weights_path, xi_ratio=xi_ratio)
         return solve_problem(problem, objective, options)

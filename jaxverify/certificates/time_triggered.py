@@ -83,13 +83,14 @@ class _TimeTriggered:
 def build_time_triggered(
     loop, net, *, delta_rho, delta_sigma=None, profile="sound", objective="trace",
     options: SolverOptions | None = None, saturation="model", sectors=None, weights_path=None,
+    bounds=None,
 ) -> Problem:
     """Assembles the baseline SDP (arguments: :func:`certify_time_triggered`)."""
     options = default_options(options)
     dr, ds = check_common(delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
                               objective=objective, saturation=saturation, options=options)
     su = setup(loop, net, LoopStructure, delta_rho=dr, delta_sigma=ds, profile=profile,
-                   saturation=saturation, sectors=sectors)
+                   saturation=saturation, sectors=sectors, bounds=bounds)
     struct = su.struct
 
     valid, valid_reasons, valid_info = validity_lmis(struct, loop, su.model, steps=1)
@@ -109,11 +110,12 @@ def build_time_triggered(
 def certify_time_triggered(
     loop, net, *, delta_rho, delta_sigma=None, profile="sound", objective="trace",
     options: SolverOptions | None = None, saturation="model", sectors=None, weights_path=None,
+    bounds=None,
 ) -> Certificate:
     """Baseline certificate: periodic sampling at every step (``vartheta = 1``, no trigger).
 
     Args:
-        loop, net, delta_rho, delta_sigma, profile, objective, options, saturation, sectors,
+        loop, net, delta_rho, delta_sigma, profile, objective, options, saturation, sectors, bounds,
             weights_path: as for
             :func:`~jaxverify.certificates.event_triggered.certify_event_triggered`. In the
             paper profile the sectors and IBP follow the paper (listed in ``unsound_reasons``).
@@ -127,5 +129,5 @@ def certify_time_triggered(
         problem = build_time_triggered(
             loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
             objective=objective, options=options, saturation=saturation, sectors=sectors,
-            weights_path=weights_path)
+            bounds=bounds, weights_path=weights_path)
         return solve_problem(problem, objective, options)

@@ -43,6 +43,8 @@ from jaxverify.errors import JaxVerifyError
 
 GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2",
               "s_max", "xi_ratio")
+MAX_RADII_ROUNDS = 10
+"""The most ``--radii-rounds`` (each a full solve)."""
 INTERVAL_NAMES = ("vartheta_min", "vartheta_max", "s_max")
 """Settings bounded by :data:`~jaxverify.cli._common.MAX_INTERVAL` (one LMI or prediction per
 step: the problem grows with them)."""
@@ -89,6 +91,17 @@ def add_parser(sub) -> None:
     p.add_argument("--weights", default=None,
                    help=WEIGHTS_HELP)
     p.add_argument("--umax", type=float, default=0.7, help=UMAX_HELP)
+    p.add_argument("--bounds", choices=("ibp", "crown"), default=None,
+                   help="pre-activation intervals behind the local sectors: interval bound "
+                        "propagation, or CROWN over the region polytope (never wider); default "
+                        "crown for the sound profile, ibp (the paper's) for the paper profile")
+    p.add_argument("--region-radii", choices=("shared", "per-neuron"), default="shared",
+                   help="shared: |W1_j x| <= delta_rho for every first-layer neuron; per-neuron: "
+                        "solve, set each radius from the ellipse's extent along W1_j (the "
+                        "largest kept at delta_rho), re-solve (--radii-rounds times); the "
+                        "largest verified ellipse is reported")
+    p.add_argument("--radii-rounds", type=int, default=2,
+                   help=f"re-solves of --region-radii per-neuron (an integer in [1, {MAX_RADII_ROUNDS}])")
     p.add_argument("--saturation", choices=("model", "ignore"), default="model",
                    help="sound profile: model the saturation as one more sector-bounded layer, or "
                         "ignore it (recorded as unsound)")
@@ -148,6 +161,9 @@ def _check_settings(args) -> None:
     check_number("--vartheta-min", args.vartheta_min, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--vartheta-max", args.vartheta_max, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--delta-rho", args.delta_rho, lo=0, lo_open=True)
+    check_number("--radii-rounds", args.radii_rounds, lo=1, hi=MAX_RADII_ROUNDS, integer=True)
+    if args.bounds == "crown" and args.profile == "paper":
+        raise CLIError("--bounds", "expected ibp with --profile paper (the paper's IBP), got crown")
     for flag, value in (("--delta-sigma", args.delta_sigma), ("--xi-ratio", args.xi_ratio)):
         if value is not None:
             check_number(flag, value, lo=0, lo_open=True)
@@ -319,6 +335,9 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     if search is not None and (len(search) != 2 or not 0 < search[0] < search[1]):
         raise CLIError("--search-delta-rho", f"expected LO,HI with 0 < LO < HI, got "
                                              f"{args.search_delta_rho!r}")
+    if args.region_radii == "per-neuron" and grid:
+        raise CLIError("--region-radii", "per-neuron radii refine one point or the best point "
+                                         "of --search-delta-rho, not a --grid")
     if search is not None and grid:
         raise CLIError("--search-delta-rho", "expected either --grid or --search-delta-rho, "
                                              "not both")
@@ -357,7 +376,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
             "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
             "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
             "profile": args.profile, "objective": args.objective, "options": options,
-            "saturation": args.saturation, "xi_ratio": args.xi_ratio}
+            "saturation": args.saturation, "xi_ratio": args.xi_ratio, "bounds": args.bounds}
     with jax.enable_x64(True):
         net, weights_path = load_network(args.weights, u_max)
         loop = pendulum(profile=args.profile, with_sector=args.with_sector)
@@ -374,8 +393,11 @@ def _run(args, sink: JsonLinesSink | None) -> int:
         if grid or search is not None:
             with sink if sink is not None else contextlib.nullcontext():
                 return _run_many(args, certify, grid, search, net, loop, sink)
-        cert = certify({})
-    rows = [("", certificate_summary(cert))]
+        if args.region_radii == "per-neuron":
+            cert, rows = _per_neuron(args, certify, net, args.delta_rho)
+        else:
+            cert = certify({})
+            rows = [("", certificate_summary(cert))]
     _print_table(rows)
     if cert.message:
         print(f"message: {cert.message}")
@@ -436,6 +458,10 @@ def _run_many(args, certify, grid, search, net, loop, sink: JsonLinesSink | None
             sink.write(summary)
         print(f"search: best delta_rho = {summary['best_delta_rho']}, area = "
               f"{summary['best_area']}, tolerance achieved {result.tol_achieved:.3g}")
+        if best is not None and args.region_radii == "per-neuron":
+            best, refined = _per_neuron(args, certify, net, best.settings["delta_rho"],
+                                        sink=sink, skip_first=best)
+            rows.extend(refined)
         certs = [best] if best is not None else []
     _print_table(rows)
     if sink is not None:
@@ -444,6 +470,37 @@ def _run_many(args, certify, grid, search, net, loop, sink: JsonLinesSink | None
     if errors:
         return EXIT_USAGE
     return 0 if any(c.verified for c in certs) else EXIT_NEGATIVE
+
+
+def _per_neuron(args, certify, net, delta_rho, sink=None, skip_first=None):
+    """``--region-radii per-neuron``: :func:`~jaxverify.certificates.refine_region_radii` from
+    ``delta_rho`` (``skip_first``: its certificate, already solved); ``(best, table rows)``."""
+    from jaxverify.certificates import certificate_summary, refine_region_radii
+
+    rows = []
+
+    def solve(radii):
+        shared = np.ndim(radii) == 0
+        if shared and skip_first is not None:
+            cert = skip_first
+        else:
+            value = float(radii) if shared else [float(r) for r in radii]
+            cert = certify({"delta_rho": value})
+        label = (f"delta_rho={float(radii):g}" if shared else
+                 f"per-neuron radii {np.min(radii):.4g}..{np.max(radii):.4g}")
+        summary = certificate_summary(cert)
+        print(f"[radii {len(rows) + 1}/{args.radii_rounds + 1}] {label}: {summary['status']}",
+              flush=True)
+        rows.append((label, summary))
+        if sink is not None and not (shared and skip_first is not None):
+            sink.write({"kind": "point", "point": {"delta_rho": cert.settings["delta_rho"]},
+                        "certificate": cert.to_json_dict()})
+        return cert
+
+    result = refine_region_radii(solve, np.asarray(net.weights[0]), delta_rho,
+                                 rounds=args.radii_rounds)
+    best = result.best if result.best is not None else result.certificates[-1]
+    return best, rows
 
 
 def _fmt(value, spec):

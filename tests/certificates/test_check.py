@@ -11,7 +11,7 @@ import pytest
 
 from jaxverify import Certificate, check_certificate, network_from_weights, pendulum, save_weights
 from jaxverify.certificates import (
-    certify_event_triggered, certify_self_triggered, certify_time_triggered,
+    certify_event_triggered, rebuild_problem, certify_self_triggered, certify_time_triggered,
 )
 from tests.helpers import lqr_weights, run_cli
 
@@ -205,3 +205,18 @@ def test_the_claim_in_words(certificates):
             **ETC, "delta_rho": 5.0})
     assert infeasible.claim == {}
 
+
+
+def test_bounds_are_recorded_and_files_without_them_rebuild_with_ibp(certificates):
+    assert certificates["etc"]["settings"]["bounds"] == "crown"  # the sound default
+    assert certificates["etc_paper"]["settings"]["bounds"] == "ibp"
+    with jax.enable_x64(True):
+        cert = certify_event_triggered(pendulum(with_sector=True), _net(), bounds="ibp", **ETC)
+    old = cert.to_json_dict()
+    del old["settings"]["bounds"]  # a file from before bounds were a setting
+    report = _check(old)
+    assert report.ok, report.failures
+    relabelled = _edit(certificates["etc"], ("settings", "bounds"), lambda _: "ibp")
+    with jax.enable_x64(True):
+        rebuilt = rebuild_problem(Certificate.from_json_dict(relabelled), _net())
+    assert rebuilt.settings["bounds"] == "ibp"
