@@ -182,13 +182,15 @@ def plot_roa(certificates, path=None, W1=None, phi: float | None = None, labels=
     return _done(fig, path)
 
 
-def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, transmitted=None,
-                    W1=None, p_bar=None, phi: float | None = None, counterexamples=None,
-                    title: str = "", margin: float = 1.3):
+def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, roa_valid_mask=None,
+                    roa_box=None, x=None, transmitted=None, W1=None, p_bar=None,
+                    phi: float | None = None, counterexamples=None, title: str = "",
+                    margin: float = 1.3):
     """A validated certificate in the ``(x1, x2)`` plane (2-D states only).
 
-    Draws the certified ellipse ``x^T P1 x = 1``, the empirical RoA grid (converged points
-    light green, the others light red), sample trajectories with their transmission instants
+    Draws the certified ellipse ``x^T P1 x = 1``, the empirical RoA grid (valid points
+    green, the other converged points light green, the others light red), the grid's box
+    (dash-dotted), sample trajectories with their transmission instants
     (dots) and initial states (open circles), the region lines ``|W1_j x| = p_bar_j``
     (dashed), the range lines ``|x1| = phi`` (dotted) and counterexample initial states (red
     crosses).
@@ -198,6 +200,9 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, tran
         path: if given, the image file to write.
         roa_axes, roa_mask: the grid axes ``(x1 values, x2 values)`` and the ``(len(x1),
             len(x2))`` converged mask of :func:`jaxverify.validation.report.empirical_roa`; None: no grid.
+        roa_valid_mask: the valid mask of the same grid (a subset of ``roa_mask``); None:
+            converged only.
+        roa_box: ``(2, 2)`` the grid's box, drawn as a rectangle; None: not drawn.
         x, transmitted: ``(K, steps + 1, 2)`` trajectories and their ``(K, steps)`` transmission
             flags; None: no trajectories.
         W1, p_bar: first-layer weights ``(a_1, 2)`` and bounds (scalar or ``(a_1,)``); both
@@ -221,6 +226,17 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, tran
         if len(roa_axes) != 2 or roa_mask.shape != tuple(len(a) for a in roa_axes):
             raise ShapeError(f"expected a mask of shape (len(x1 axis), len(x2 axis)), got "
                              f"{roa_mask.shape} for axes of {[len(a) for a in roa_axes]}")
+        if roa_valid_mask is not None:
+            roa_valid_mask = np.asarray(roa_valid_mask, bool)
+            if roa_valid_mask.shape != roa_mask.shape:
+                raise ShapeError(f"expected a valid mask of the converged mask's shape "
+                                 f"{roa_mask.shape}, got {roa_valid_mask.shape}")
+    elif roa_valid_mask is not None:
+        raise ShapeError("expected roa_valid_mask only with roa_axes and roa_mask")
+    if roa_box is not None:
+        roa_box = np.asarray(roa_box, np.float64)
+        if roa_box.shape != (2, 2):
+            raise ShapeError(f"expected roa_box of shape (2, 2), got {roa_box.shape}")
     if x is not None:
         x = np.asarray(x, np.float64)
         sent = np.zeros(x.shape[:2], bool) if transmitted is None else np.asarray(transmitted, bool)
@@ -238,8 +254,9 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, tran
     ax = fig.subplots()
     ell = _ellipse_points(P1)
     if roa_mask is not None:
-        xlim = (roa_axes[0][0], roa_axes[0][-1])
-        ylim = (roa_axes[1][0], roa_axes[1][-1])
+        pad = [0.03 * (a[-1] - a[0]) for a in roa_axes]  # the box's outline stays visible
+        xlim = (roa_axes[0][0] - pad[0], roa_axes[0][-1] + pad[0])
+        ylim = (roa_axes[1][0] - pad[1], roa_axes[1][-1] + pad[1])
     else:
         extent = margin * np.abs(ell).max(axis=0)
         xlim, ylim = (-extent[0], extent[0]), (-extent[1], extent[1])
@@ -249,11 +266,25 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, x=None, tran
     if roa_mask is not None:
         from matplotlib.colors import ListedColormap
 
-        colors = ("#f6cfcb", "#d3ecd0")  # not converged, converged
-        ax.pcolormesh(roa_axes[0], roa_axes[1], roa_mask.T.astype(float), shading="nearest",
-                      cmap=ListedColormap(colors), vmin=0.0, vmax=1.0, rasterized=True)
+        colors = ("#f6cfcb", "#d3ecd0", "#7fc27a")  # not converged, converged, valid
+        level = roa_mask.astype(float)
+        if roa_valid_mask is not None:
+            level = level + (roa_valid_mask & roa_mask)
+        ax.pcolormesh(roa_axes[0], roa_axes[1], level.T, shading="nearest",
+                      cmap=ListedColormap(colors[:3 if roa_valid_mask is not None else 2]),
+                      vmin=0.0, vmax=2.0 if roa_valid_mask is not None else 1.0,
+                      rasterized=True)
+        if roa_valid_mask is not None:
+            handles.append(Patch(color=colors[2], label=f"grid: valid, premises kept "
+                                                        f"({roa_valid_mask.mean():.1%})"))
         handles += [Patch(color=colors[1], label=f"grid: converged ({roa_mask.mean():.1%})"),
                     Patch(color=colors[0], label="grid: not converged")]
+    if roa_box is not None:
+        from matplotlib.patches import Rectangle
+
+        ax.add_patch(Rectangle((roa_box[0, 0], roa_box[1, 0]), roa_box[0, 1] - roa_box[0, 0],
+                               roa_box[1, 1] - roa_box[1, 0], fill=False, ec="0.2", lw=1.0,
+                               ls="-.", label="grid box"))
     if x is not None:
         for k in range(x.shape[0]):
             line, = ax.plot(x[k, :, 0], x[k, :, 1], lw=0.9, alpha=0.9,

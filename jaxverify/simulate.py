@@ -90,6 +90,8 @@ class Summary:
         transmissions: number of transmissions over ``k = 0 .. steps-1`` (int).
         max_abs_x: ``(n,)`` ``max_k |x_i(k)|`` over ``k = 0 .. steps``.
         max_abs_preact1: ``(a_1,)`` ``max_k |W1 x(k) + b1|`` over ``k = 0 .. steps``.
+        max_abs_preact1_held: ``(a_1,)`` ``max |W1 x_hat + b1|`` over the transmitted (held)
+            states, the network's inputs: the states the local sectors are applied at.
         max_abs_u: ``(m,)`` the largest ``|raw network output|`` requested at a transmission.
         min_alpha: the smallest ``alpha`` in force over ``k = 0 .. steps-1`` (0 unless ETC).
         finite: no NaN or inf in any state or network output.
@@ -101,6 +103,7 @@ class Summary:
     transmissions: jnp.ndarray
     max_abs_x: jnp.ndarray
     max_abs_preact1: jnp.ndarray
+    max_abs_preact1_held: jnp.ndarray
     max_abs_u: jnp.ndarray
     min_alpha: jnp.ndarray
     finite: jnp.ndarray
@@ -205,6 +208,7 @@ def _carry0(loop, net, trigger, x0s, summary):
         jnp.zeros((B,), jnp.int32),  # transmissions
         jnp.abs(x0s),  # max |x|
         _preact1(net, x0s, dtype),  # max |p_1|
+        jnp.zeros((B, net.weights[0].shape[0]), dtype),  # max |p_1| at transmissions
         jnp.zeros((B, net.m), dtype),  # max |u_raw| at transmissions
         jnp.full((B,), jnp.inf, dtype),  # min alpha
         jnp.all(jnp.isfinite(eta0), axis=1),  # finite
@@ -269,13 +273,14 @@ def _scan_segment(loop, net, trigger, carry, k0, varthetas, length, summary):
     def body_summary(carry, k):
         carry, acc = carry
         carry, (transmit, alpha, _) = advance(carry, k)
-        eta_next, _, _, _, u_raw = carry
-        count, mx, mp, mu_, ma, fin = acc
+        eta_next, x_hat, _, _, u_raw = carry
+        count, mx, mp, mph, mu_, ma, fin = acc
         x_next = eta_next[:, :n]
         acc = (
             count + transmit.astype(jnp.int32),
             jnp.maximum(mx, jnp.abs(x_next)),
             jnp.maximum(mp, _preact1(net, x_next, dtype)),
+            jnp.maximum(mph, jnp.where(transmit[:, None], _preact1(net, x_hat, dtype), 0)),
             jnp.maximum(mu_, jnp.where(transmit[:, None], jnp.abs(u_raw), 0)),
             jnp.minimum(ma, alpha),
             fin & jnp.all(jnp.isfinite(eta_next), axis=1) & jnp.all(jnp.isfinite(u_raw), axis=1),
@@ -288,11 +293,12 @@ def _scan_segment(loop, net, trigger, carry, k0, varthetas, length, summary):
 
 def _summary_of(loop, carry, converge_tol) -> Summary:
     """The :class:`Summary` of a summary-mode carry (after any number of steps)."""
-    (eta_f, *_), (count, mx, mp, mu_, ma, fin) = carry
+    (eta_f, *_), (count, mx, mp, mph, mu_, ma, fin) = carry
     x_f = eta_f[:, :loop.n]
     return Summary(
         x_final=x_f, eta_final=eta_f, transmissions=count, max_abs_x=mx,
-        max_abs_preact1=mp, max_abs_u=mu_, min_alpha=ma, finite=fin,
+        max_abs_preact1=mp, max_abs_preact1_held=mph, max_abs_u=mu_, min_alpha=ma,
+        finite=fin,
         converged=fin & (jnp.linalg.norm(x_f, axis=1) <= converge_tol),
     )
 

@@ -148,6 +148,7 @@ def summary_from_trajectory(tr, net, tol):
     return {
         "x_final": x[-1], "eta_final": eta[-1], "transmissions": sent.sum(),
         "max_abs_x": np.abs(x).max(0), "max_abs_preact1": np.abs(x @ W1.T).max(0),
+        "max_abs_preact1_held": np.abs(x[:-1][sent] @ W1.T).max(0),
         "max_abs_u": np.abs(np.asarray(tr.u_raw)[sent]).max(0), "min_alpha": np.asarray(tr.alpha).min(),
         "finite": np.isfinite(eta).all(), "converged": np.linalg.norm(x[-1]) <= tol,
     }

@@ -11,7 +11,8 @@ varthetas x S steps = T trajectory-steps, about M MiB per chunk``) and refuses (
 above the limits: more than ``--max-trajectory-steps`` trajectory-steps (default
 :data:`MAX_TRAJECTORY_STEPS`), more than :data:`MAX_CHUNK_MIB` MiB per chunk (``--chunk-size``)
 or for the full trajectories kept (``--steps``), a grid of more than :data:`MAX_GRID` points per
-axis (:data:`~jaxverify.validation.empirical_roa.MAX_GRID_POINTS` in all). A Ctrl-C after the
+axis (:data:`~jaxverify.validation.empirical_roa.MAX_GRID_POINTS` in all); the estimate counts
+the boundary points of every round the RoA box may grow (``--roa-rounds``). A Ctrl-C after the
 first Monte-Carlo chunk writes the report of what was complete to ``--json``, marked
 ``"interrupted": true`` (``samples_completed``, ``interrupted_phase``), and exits 130.
 """
@@ -42,6 +43,10 @@ MAX_CHUNK_MIB = 4096
 """The most memory one chunk (or the full trajectories kept) may need, estimated, in MiB."""
 MAX_GRID = 2001
 """The most ``--grid`` points per axis."""
+ROA_MAX_ROUNDS = 10
+ROA_MAX_SCALE = 16.0
+"""Defaults of :func:`jaxverify.validation.empirical_roa.empirical_roa` (the same names there),
+repeated here so that ``--help`` loads no JAX (tests/cli check that they agree)."""
 _MIB = 2 ** 20
 
 
@@ -62,12 +67,25 @@ def add_parser(sub) -> None:
                         f"trajectories kept would need more than about {MAX_CHUNK_MIB} MiB)")
     p.add_argument("--max-trajectory-steps", type=float, default=MAX_TRAJECTORY_STEPS,
                    help="refuse a run of more trajectory-steps than this (samples x varthetas x "
-                        "steps, plus grid points x varthetas x steps; default %(default).0e)")
+                        "steps, plus grid points x varthetas x steps, counting the boundary points "
+                        "of every --roa-rounds round; default %(default).0e)")
     p.add_argument("--boundary-fraction", type=float, default=0.2,
                    help="fraction of the samples on the ellipsoid's boundary")
     p.add_argument("--grid", type=int, default=201,
                    help=f"grid points per axis, at most {MAX_GRID} (and {MAX_GRID}^2 in all), "
                         "simulated in chunks of --chunk-size (0: no RoA grid)")
+    p.add_argument("--roa-max-box", default=None, metavar="S|LO:HI,LO:HI",
+                   help="cap of the empirical RoA's growing box: a number S > 0 (S times the "
+                        "certified ellipse's bounding box on every axis) or one LO:HI per state "
+                        "axis, e.g. --roa-max-box=-0.73:0.73,-20:20 (write it with '=' when it "
+                        "starts with '-'); default: the range of the plant IQC on its axes (|x1| <= "
+                        f"phi for the pendulum) and {ROA_MAX_SCALE:g} times the bounding box on "
+                        "the others")
+    p.add_argument("--roa-rounds", type=int, default=ROA_MAX_ROUNDS,
+                   help="the most rounds the RoA box grows: from 1.5 times the ellipse's "
+                        "bounding box, every face of the grid whose boundary points converge "
+                        "moves out (the axis' extent doubles), up to --roa-max-box "
+                        "(default %(default)s; 0: the fixed 1.5x box)")
     p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
     p.add_argument("--diagnose", action="store_true",
                    help="event-triggered (Theorem 1) certificates: trace the proof along up to 8 "
@@ -85,7 +103,8 @@ def add_parser(sub) -> None:
                         "of what was complete, with \"interrupted\": true")
     p.add_argument("--plot", default=None, metavar="OUT.png",
                    help="write a figure here (.png, .pdf or .svg): the certified ellipse, the "
-                        "empirical RoA grid, sample trajectories from the boundary with their "
+                        "empirical RoA grid (valid, converged, not converged) and its box, "
+                        "sample trajectories from the boundary with their "
                         "transmissions, the region and range lines, and counterexample initial "
                         "states")
     p.set_defaults(handler=run)
@@ -111,8 +130,10 @@ def _check_size(args, n_varthetas: int, n: int | None = None, loop=None, net=Non
     if points > MAX_GRID_POINTS:
         raise CLIError("--grid", f"expected at most {MAX_GRID_POINTS} grid points in all, got "
                                  f"{args.grid}^{n} = {points}")
+    ring = points - max(args.grid - 2, 0) ** n if points else 0  # the boundary of a round
+    grown = args.roa_rounds * ring
     mc_steps = args.samples * n_varthetas * args.steps
-    grid_steps = points * n_varthetas * args.steps
+    grid_steps = (points + grown) * n_varthetas * args.steps
     total = mc_steps + grid_steps
     if total > args.max_trajectory_steps:
         flag = "--grid" if grid_steps > mc_steps else "--samples"
@@ -136,7 +157,9 @@ def _check_size(args, n_varthetas: int, n: int | None = None, loop=None, net=Non
         raise CLIError("--steps", f"expected the full trajectories kept to need at most about "
                                   f"{MAX_CHUNK_MIB} MiB, got about {full:.0f} MiB for "
                                   f"{args.steps} steps; lower --steps")
-    grid = f" (+ {points} grid points: {grid_steps:.3g})" if points else ""
+    rounds = (f" and up to {args.roa_rounds} x {ring} boundary points growing the box"
+              if grown else "")
+    grid = f" (+ {points} grid points{rounds}: {grid_steps:.3g})" if points else ""
     return (f"validate: {args.samples} samples x {n_varthetas} varthetas x {args.steps} steps = "
             f"{mc_steps:.3g} trajectory-steps{grid}, about {_mib(per_chunk)} MiB per chunk of "
             f"{chunk}")
@@ -144,6 +167,42 @@ def _check_size(args, n_varthetas: int, n: int | None = None, loop=None, net=Non
 
 def _mib(x: float) -> str:
     return f"{x:.1f}" if x < 10 else f"{x:.0f}"
+
+
+def _parse_max_box(text: str | None):
+    """``--roa-max-box``: None, a number > 0, or a list of ``[lo, hi]`` (CLIError if bad)."""
+    if text is None:
+        return None
+    expected = ("expected a number > 0 (times the ellipse's bounding box) or LO:HI,LO:HI "
+                "(one pair per state axis, LO < HI)")
+    try:
+        scale = float(text)
+    except ValueError:
+        scale = None
+    if scale is not None:
+        if not (math.isfinite(scale) and scale > 0):
+            raise CLIError("--roa-max-box", f"{expected}, got {text!r}")
+        return scale
+    try:
+        pairs = [[float(v) for v in part.split(":")] for part in text.split(",")]
+    except ValueError:
+        raise CLIError("--roa-max-box", f"{expected}, got {text!r}") from None
+    if any(len(p) != 2 or not all(map(math.isfinite, p)) or p[0] >= p[1] for p in pairs):
+        raise CLIError("--roa-max-box", f"{expected}, got {text!r}")
+    return pairs
+
+
+def _roa_line(roa: dict) -> str:
+    """The summary line of the empirical RoA (its JSON dict)."""
+    def num(x):
+        return "n/a" if x is None else f"{x:.4g}"
+
+    box = ", ".join(f"[{lo:.3g}, {hi:.3g}]" for lo, hi in roa["box"])
+    return (f"empirical RoA: valid area {num(roa['valid_area'])} (converged area "
+            f"{num(roa['converged_area'])}), certified/valid {num(roa['certified_to_empirical'])}"
+            f", certified/converged {num(roa['certified_to_converged'])}; box {box} after "
+            f"{roa['rounds']} rounds, box_limited {roa['box_limited']}, valid_box_limited "
+            f"{roa['valid_box_limited']}")
 
 
 def _run(args) -> int:
@@ -157,7 +216,8 @@ def _run(args) -> int:
     )
 
     for flag, value, lo in (("--samples", args.samples, 1), ("--steps", args.steps, 1),
-                            ("--chunk-size", args.chunk_size, 1), ("--grid", args.grid, 0)):
+                            ("--chunk-size", args.chunk_size, 1), ("--grid", args.grid, 0),
+                            ("--roa-rounds", args.roa_rounds, 0)):
         if value < lo:
             raise CLIError(flag, f"expected an integer >= {lo}, got {value}")
     if not 0.0 <= args.boundary_fraction <= 1.0:
@@ -165,6 +225,10 @@ def _run(args) -> int:
     if not (math.isfinite(args.max_trajectory_steps) and args.max_trajectory_steps > 0):
         raise CLIError("--max-trajectory-steps", f"expected a finite number > 0, got "
                                                  f"{args.max_trajectory_steps}")
+    max_box = _parse_max_box(args.roa_max_box)
+    if max_box is not None and args.roa_rounds == 0:
+        raise CLIError("--roa-max-box", "expected --roa-rounds >= 1 with it (--roa-rounds 0 "
+                                        "keeps the fixed box, which has no cap)")
     _check_size(args, 1)  # before reading (and re-checking) the certificate
     if args.plot and importlib.util.find_spec("matplotlib") is None:
         raise CLIError("--plot", "the figure needs matplotlib, which is not installed "
@@ -175,13 +239,16 @@ def _run(args) -> int:
         loop = loop_from_settings(cert.settings)
         _, _, varthetas = trigger_from_certificate(cert, loop)
         V = 1 if varthetas is None else len(varthetas)
+        if isinstance(max_box, list) and len(max_box) != loop.n:
+            raise CLIError("--roa-max-box", f"expected {loop.n} LO:HI pairs (one per state "
+                                            f"axis), got {len(max_box)}: {args.roa_max_box!r}")
         print(_check_size(args, V, loop.n, loop, net), flush=True)
         try:
             report = validate_certificate(
                 cert, loop, net, key=jax.random.key(args.seed), samples=args.samples,
                 steps=args.steps, boundary_fraction=args.boundary_fraction, grid=args.grid,
                 falsify=args.falsify, chunk_size=args.chunk_size, progress=ProgressLine,
-                diagnose=args.diagnose)
+                diagnose=args.diagnose, roa_max_box=max_box, roa_rounds=args.roa_rounds)
         except ValidationInterrupted as exc:
             return _keep_interrupted(args, exc.report, check)
     out = {**report.to_json_dict(), "certificate_check": check_record(check)}
@@ -196,8 +263,7 @@ def _run(args) -> int:
         print(f"  premise {name}: {item['count']} ({item['fraction']})")
     print(f"  alpha < 0: {out['alpha_negative']}")
     if out.get("empirical_roa"):
-        print(f"empirical RoA area {out['empirical_roa']['area']:.4g}, certified/empirical "
-              f"{out['empirical_roa']['certified_to_empirical']:.4g}")
+        print(_roa_line(out["empirical_roa"]))
     if out["diagnosis"] is not None:
         counts = ", ".join(f"{k} {v}" for k, v in out["diagnosis_summary"].items())
         print(f"proof diagnosis of {len(out['diagnosis'])} examples: "

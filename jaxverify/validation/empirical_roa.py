@@ -1,6 +1,28 @@
 """Empirical region of attraction on a grid (:func:`empirical_roa`), re-exported by
-:mod:`jaxverify.validation.report`: the converged fraction of a grid over a box around the certified
-ellipsoid, its area, and the certificate's conservatism ``area(E) / empirical area``.
+:mod:`jaxverify.validation.report`: two sets of a grid over a box around the certified
+ellipsoid, their areas, and the certificate's conservatism ``area(E) / empirical area``.
+
+* **converged**: the grid points whose rollouts converge for every ``vartheta``;
+* **valid**: the converged points whose trajectories also keep every premise of the
+  certificate's proof at every step (DESIGN items 4, 5, 8, 9, 11): ``|nu| <= nu_bound``
+  (``|x1| <= phi``), the held states (the network's inputs) in the region ``|W1_j x_hat| <=
+  p_bar_j`` of the local sectors, the applied ``|u|`` within the certificate's ``u_bound``, the
+  raw ``|u|`` below the limit a certificate that ignored the saturation assumed, and ``alpha >=
+  0``. The premises are those :mod:`jaxverify.validation.monte_carlo` counts, from the same
+  summaries (its ``_chunk_flags``), except that the region is checked at the held states.
+
+The valid set is the empirical counterpart of what the certificate claims (convergence *in
+the region its bounds assume*); ``certified_to_empirical`` compares the ellipsoid with it,
+``certified_to_converged`` with the converged set.
+
+**Growing box.** A fixed box around the ellipsoid may lie inside the region of attraction:
+every point converges and the ratio measures the box. Starting from ``ROA_BOX_SCALE`` times the
+ellipsoid's bounding box, each round simulates the grid's boundary (its outer ring of points,
+same resolution) and moves every face that holds a converged point outwards by half the
+axis' extent (the extent doubles when both faces move), up to the cap ``max_box``, until no
+face that can still move holds a converged point, or for ``max_rounds`` rounds. The result is
+one ``grid^n`` grid over the final box. ``box_limited``: its boundary still holds converged
+points (the cap, the rounds or the fixed box cut the converged set).
 """
 
 from __future__ import annotations
@@ -9,18 +31,35 @@ import dataclasses
 import math
 import time
 
+import jax
 import numpy as np
 
-from jaxverify.validation.monte_carlo import MC_CHUNK_DEFAULT, _check_int, _summaries, check_alpha0
 from jaxverify._progress import progress_line
 from jaxverify.certificates.result import Ellipsoid
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.simulate import CONVERGE_TOL
+from jaxverify.validation.monte_carlo import (
+    DIVERGE_BOUND,
+    MC_CHUNK_DEFAULT,
+    _check_int,
+    _chunk_flags,
+    _nu_coords,
+    _summaries,
+    check_alpha0,
+)
 
-ROA_BOX_SCALE = 1.5  # default grid box: this times the ellipsoid's bounding box
+ROA_BOX_SCALE = 1.5  # default start box: this times the ellipsoid's bounding box
+ROA_MAX_SCALE = 16.0
+"""Default cap of the growing box on the axes no IQC range bounds: this times the ellipsoid's
+bounding box (the axes of ``nu``, e.g. the pendulum's ``x1``, stop at ``|nu| <= nu_bound``)."""
+ROA_MAX_ROUNDS = 10
+"""Default of ``max_rounds``: the most times the box grows (0: the start box only)."""
 MAX_GRID_POINTS = 2001 ** 2
 """The most grid points :func:`empirical_roa` accepts (``grid ** n``): its mask and the
 summaries of one chunk are in memory, the points are simulated chunk by chunk."""
+VALID_CHECKS = ("x1_range", "preactivation", "input_limit", "u_bound", "alpha_negative")
+"""The premises a valid point keeps, in the order reported (those :func:`empirical_roa` is
+given; ``alpha_negative`` always)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,9 +67,18 @@ class EmpiricalRoA:
     """Outcome of :func:`empirical_roa`.
 
     ``mask[i, j, ...]`` is True where the grid point ``(axes[0][i], axes[1][j], ...)``
-    converged for every ``vartheta``; ``area`` is ``fraction * box volume`` (``n = 2``: an
-    area), ``certified_to_empirical = certified_area / area``; ``ellipse_not_converged``
-    counts grid points inside the ellipsoid that did not converge (each contradicts it).
+    converged for every ``vartheta`` (``fraction`` of the grid, ``converged_area``);
+    ``valid_mask`` where it is also valid (``valid_fraction``, ``valid_area``; module
+    docstring). ``area`` is the empirical RoA's area, that of the valid set (volume when ``n >
+    2``), ``certified_to_empirical = certified_area / valid_area`` and
+    ``certified_to_converged = certified_area / converged_area`` (None when the area is 0).
+    ``ellipse_not_converged`` counts grid points inside the ellipsoid that did not converge
+    (each contradicts it), ``ellipse_not_valid`` those that converged but broke a premise.
+    ``valid_checks`` names the premises checked, ``invalid_counts`` the converged points that
+    broke each. ``box`` is the final box, ``boxes`` the box of every round (the start box
+    first), ``rounds`` how often it grew, ``max_box`` its cap; ``box_limited``: converged points
+    on the final box's boundary, ``valid_box_limited``: valid points on a face of it that is
+    not the IQC's range ``|nu| = nu_bound`` (the valid set cannot extend past those).
     """
 
     axes: tuple = dataclasses.field(repr=False)
@@ -42,6 +90,19 @@ class EmpiricalRoA:
     certified_to_empirical: float | None
     ellipse_points: int
     ellipse_not_converged: int
+    valid_mask: np.ndarray = dataclasses.field(repr=False)
+    valid_fraction: float
+    valid_area: float
+    converged_area: float
+    certified_to_converged: float | None
+    ellipse_not_valid: int
+    valid_checks: tuple
+    invalid_counts: dict
+    box_limited: bool
+    valid_box_limited: bool
+    rounds: int
+    boxes: tuple = dataclasses.field(repr=False)
+    max_box: np.ndarray | None = dataclasses.field(repr=False)
     seconds: float = 0.0
 
     def to_json_dict(self) -> dict:
@@ -50,28 +111,133 @@ class EmpiricalRoA:
                 "certified_area": self.certified_area,
                 "certified_to_empirical": self.certified_to_empirical,
                 "ellipse_points": self.ellipse_points,
-                "ellipse_not_converged": self.ellipse_not_converged, "seconds": self.seconds}
+                "ellipse_not_converged": self.ellipse_not_converged,
+                "converged_fraction": self.fraction, "converged_area": self.converged_area,
+                "valid_fraction": self.valid_fraction, "valid_area": self.valid_area,
+                "certified_to_converged": self.certified_to_converged,
+                "ellipse_not_valid": self.ellipse_not_valid,
+                "valid_checks": list(self.valid_checks),
+                "invalid_counts": dict(self.invalid_counts),
+                "box_limited": self.box_limited, "valid_box_limited": self.valid_box_limited,
+                "rounds": self.rounds, "boxes": [b.tolist() for b in self.boxes],
+                "max_box": None if self.max_box is None else self.max_box.tolist(),
+                "seconds": self.seconds}
+
+
+def _check_box(name, box, n) -> np.ndarray:
+    b = np.asarray(box, np.float64)
+    if b.shape != (n, 2) or not np.all(np.isfinite(b)) or np.any(b[:, 1] <= b[:, 0]):
+        raise ShapeError(f"expected {name} of shape ({n}, 2) with finite lower < upper, got "
+                         f"{np.asarray(box).tolist()}")
+    return b
+
+
+def _nu_limits(loop, n, bound) -> np.ndarray:
+    """``|x_i| <= bound / c`` on the axes of ``nu = c x_i`` (inf elsewhere, and where
+    ``bound`` is None or ``nu`` is not one state coordinate per row)."""
+    lim = np.full(n, np.inf)
+    if bound is None:
+        return lim
+    try:
+        idx, scale = _nu_coords(loop)
+    except SettingError:
+        return lim
+    for i, c in zip(idx, scale):
+        lim[i] = min(lim[i], float(bound) / c)
+    return lim
+
+
+def roa_max_box(loop, P1, max_box=None) -> np.ndarray:
+    """The cap of :func:`empirical_roa`'s growing box, ``(n, 2)``.
+
+    ``max_box`` None: ``|x_i| <= nu_bound / c`` on the axes of ``nu = c x_i`` (the range where
+    the loop's IQC holds, ``|x1| <= phi`` for the pendulum), ``ROA_MAX_SCALE`` times the
+    ellipsoid's bounding box on the others; a number ``s > 0``: ``s`` times the bounding box on
+    every axis; an ``(n, 2)`` box: itself.
+
+    Raises:
+        SettingError: a number that is not finite and > 0. ShapeError: a malformed box.
+    """
+    P1 = np.asarray(P1, np.float64)
+    n = P1.shape[0]
+    half = np.sqrt(np.diag(np.linalg.inv(P1)))
+    if max_box is None:
+        h = np.minimum(ROA_MAX_SCALE * half, _nu_limits(loop, n, loop.plant.nu_bound))
+        return np.stack([-h, h], axis=1)
+    if isinstance(max_box, (int, float, np.integer, np.floating)) and not isinstance(max_box, bool):
+        s = float(max_box)
+        if not (math.isfinite(s) and s > 0):
+            raise SettingError(f"expected max_box a number > 0 (times the ellipsoid's bounding "
+                               f"box) or an ({n}, 2) box, got {max_box!r}")
+        return np.stack([-s * half, s * half], axis=1)
+    return _check_box("max_box", max_box, n)
+
+
+def _ring(grid: int, n: int) -> np.ndarray:
+    """Flat indices (into the ``(grid,) * n`` mask) of the grid's boundary points."""
+    ring = np.zeros((grid,) * n, bool)
+    for i in range(n):
+        idx = [slice(None)] * n
+        for end in (0, grid - 1):
+            idx[i] = end
+            ring[tuple(idx)] = True
+    return np.flatnonzero(ring)
+
+
+def _faces(hit, flat, grid, n) -> np.ndarray:
+    """``(n, 2)``: whether the points ``flat`` with ``hit`` lie on each face (lower, upper)."""
+    sub = np.unravel_index(flat[hit], (grid,) * n)
+    return np.array([[np.any(s == 0), np.any(s == grid - 1)] for s in sub], bool)
+
+
+def _grow(box, faces, cap) -> np.ndarray:
+    """Each face in ``faces`` moved out by half the axis' extent, clipped to ``cap``."""
+    step = 0.5 * (box[:, 1] - box[:, 0])
+    lo = np.where(faces[:, 0], np.maximum(box[:, 0] - step, cap[:, 0]), box[:, 0])
+    hi = np.where(faces[:, 1], np.minimum(box[:, 1] + step, cap[:, 1]), box[:, 1])
+    return np.stack([lo, hi], axis=1)
 
 
 def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: int,
                   varthetas=None, converge_tol: float = CONVERGE_TOL,
-                  chunk_size: int | None = None, progress=False) -> EmpiricalRoA:
-    """Converged fraction on a ``grid^n`` grid over ``box`` (``(n, 2)`` lower/upper bounds;
-    default: ``ROA_BOX_SCALE`` times the ellipsoid's bounding box ``|x_i| <= sqrt((P1^-1)_ii)``).
+                  chunk_size: int | None = None, progress=False, max_box=None,
+                  max_rounds: int = ROA_MAX_ROUNDS, p_bar=None, phi=None, u_max_assumed=None,
+                  u_bound=None) -> EmpiricalRoA:
+    """The converged and the valid set (module docstring) on a ``grid^n`` grid over a box
+    grown from ``box`` (``(n, 2)`` lower/upper bounds; default: ``ROA_BOX_SCALE`` times the
+    ellipsoid's bounding box ``|x_i| <= sqrt((P1^-1)_ii)``).
 
     The empirical RoA is limited to the box and to ``steps``: a slowly converging state counts
-    as not converged. The grid points are built and simulated ``chunk_size`` at a time (None:
-    ``MC_CHUNK_DEFAULT``), in the order of the flattened ``mask``; at most
-    :data:`MAX_GRID_POINTS` points.
+    as not converged. The grid points (and each round's boundary points) are built and
+    simulated ``chunk_size`` at a time (None: ``MC_CHUNK_DEFAULT``), in the order of the
+    flattened ``mask``; at most :data:`MAX_GRID_POINTS` points.
+
+    Args:
+        loop, net, trigger, P1, steps, varthetas, converge_tol: as in
+            :func:`~jaxverify.validation.monte_carlo.monte_carlo`.
+        max_box: the cap of the growing box (:func:`roa_max_box`: None, a scale of the
+            ellipsoid's bounding box, or an ``(n, 2)`` box); the start box is clipped to it.
+        max_rounds: the most rounds of growth; 0: the start box as given, ``max_box`` unused.
+        p_bar, phi, u_max_assumed: the premises of
+            :func:`~jaxverify.validation.monte_carlo.monte_carlo` (None: not checked), the
+            region ``p_bar`` at the held states.
+        u_bound: ``(m,)`` or scalar bound on the applied ``|u|`` the certificate relies on
+            (its ``settings["u_bound"]``); None: not checked.
+        progress: a progress line after each chunk (:mod:`jaxverify._progress`).
 
     Raises:
-        SettingError: ``grid`` not an int >= 1, or ``grid ** n > MAX_GRID_POINTS``.
+        SettingError: ``grid`` not an int >= 1, ``grid ** n > MAX_GRID_POINTS``,
+            ``max_rounds`` not an int >= 0, a bad ``max_box`` number, a start box outside
+            the cap. ShapeError: a malformed ``box`` or ``max_box``.
     """
     t0 = time.perf_counter()
     check_alpha0(trigger)
+    if p_bar is not None and net.has_bias:
+        raise SettingError("the preactivation check assumes a bias-free network (p* = 0)")
     ell = Ellipsoid(P1)
     n = ell.n
     grid = _check_int("grid", grid)
+    rounds_max = _check_int("max_rounds", max_rounds, lo=0)
     total = grid ** n
     if total > MAX_GRID_POINTS:
         raise SettingError(f"expected at most {MAX_GRID_POINTS} grid points, got grid^n = "
@@ -79,35 +245,98 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
     if box is None:
         half = ROA_BOX_SCALE * np.sqrt(np.diag(np.linalg.inv(ell.P1)))
         box = np.stack([-half, half], axis=1)
-    box = np.asarray(box, np.float64)
-    if box.shape != (n, 2) or np.any(box[:, 1] <= box[:, 0]):
-        raise ShapeError(f"expected box of shape ({n}, 2) with lower < upper, got {box.tolist()}")
-    axes = tuple(np.linspace(lo, hi, grid) for lo, hi in box)
+    box = _check_box("box", box, n)
+    cap = None
+    if rounds_max:
+        cap = roa_max_box(loop, ell.P1, max_box)
+        box = np.stack([np.maximum(box[:, 0], cap[:, 0]), np.minimum(box[:, 1], cap[:, 1])], 1)
+        if np.any(box[:, 1] <= box[:, 0]):
+            raise SettingError(f"expected max_box to overlap the start box, got max_box "
+                               f"{cap.tolist()}")
     vts = None if varthetas is None else tuple(int(v) for v in np.asarray(varthetas))
-    chunk = min(total, MC_CHUNK_DEFAULT if chunk_size is None
-                else _check_int("chunk_size", chunk_size))
-    conv = np.zeros(total, bool)
-    inside = np.zeros(total, bool)
-    n_chunks = math.ceil(total / chunk)
+    chunk = MC_CHUNK_DEFAULT if chunk_size is None else _check_int("chunk_size", chunk_size)
+    nu = None if phi is None else _nu_coords(loop)
+    pb = None
+    if p_bar is not None and len(net.weights) >= 2:
+        pb = np.broadcast_to(np.asarray(p_bar, np.float64), (net.weights[0].shape[0],))
+    ub = None if u_bound is None else np.broadcast_to(np.asarray(u_bound, np.float64), (net.m,))
+    flag_kw = {"diverge_bound": DIVERGE_BOUND, "nu": nu, "pb": pb, "phi": phi,
+               "u_max": None if u_max_assumed is None else float(u_max_assumed),
+               "held": True, "u_bound": ub, "u_sat": net.u_max}
+    checks = tuple(k for k, on in zip(VALID_CHECKS, (
+        phi is not None, pb is not None, u_max_assumed is not None, ub is not None, True)) if on)
+
+    def simulate(bx, flat, what, line):
+        """Converged and per-check failure flags of the grid points ``flat`` over ``bx``."""
+        axes = tuple(np.linspace(lo, hi, grid) for lo, hi in bx)
+        size = total if flat is None else len(flat)
+        c_len = min(size, chunk)
+        conv, inside = np.zeros(size, bool), np.zeros(size, bool)
+        bad = {k: np.zeros(size, bool) for k in checks}
+        kind = "grid" if flat is None else "boundary"
+        n_chunks = math.ceil(size / c_len)
+        for c in range(n_chunks):
+            start, stop = c * c_len, min(size, (c + 1) * c_len)
+            ids = np.arange(start, stop) if flat is None else flat[start:stop]
+            sub = np.unravel_index(ids, (grid,) * n)
+            pts = np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
+            summ = jax.tree.map(lambda a: np.asarray(a)[None] if vts is None else np.asarray(a),
+                                _summaries(loop, net, trigger, pts, steps, vts, chunk_size=c_len,
+                                           progress=False, converge_tol=converge_tol))
+            conv[start:stop] = summ.converged.all(axis=0)
+            inside[start:stop] = ell.contains(pts)
+            flags = _chunk_flags(summ, **flag_kw)
+            for k in checks:
+                bad[k][start:stop] = flags[k][0].any(axis=0)
+            line.update(f"{what}chunk {c + 1}/{n_chunks}, {stop}/{size} {kind} points")
+        return axes, conv, inside, bad
+
+    boxes = [box]
     line = progress_line(progress, "empirical_roa")
     try:
-        for c in range(n_chunks):
-            start, stop = c * chunk, min(total, (c + 1) * chunk)
-            sub = np.unravel_index(np.arange(start, stop), (grid,) * n)
-            pts = np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
-            summ = _summaries(loop, net, trigger, pts, steps, vts, chunk_size=chunk,
-                              progress=False, converge_tol=converge_tol)
-            ok = np.asarray(summ.converged)
-            conv[start:stop] = ok if vts is None else ok.all(axis=0)
-            inside[start:stop] = ell.contains(pts)
-            line.update(f"chunk {c + 1}/{n_chunks}, {stop}/{total} grid points")
+        ring = _ring(grid, n) if rounds_max else None
+        for r in range(rounds_max):
+            _, conv_r, _, _ = simulate(box, ring, f"round {r + 1}, ", line)
+            at_cap = np.stack([box[:, 0] <= cap[:, 0], box[:, 1] >= cap[:, 1]], axis=1)
+            grow = _faces(conv_r, ring, grid, n) & ~at_cap
+            if not grow.any():
+                break
+            box = _grow(box, grow, cap)
+            boxes.append(box)
+        axes, conv, inside, bad = simulate(box, None, "", line)
     finally:
         line.close()
+    return _result(ell, axes, box, conv, inside, bad, checks, grid, n, boxes, cap, phi, loop,
+                   t0)
+
+
+def _result(ell, axes, box, conv, inside, bad, checks, grid, n, boxes, cap, phi, loop,
+            t0) -> EmpiricalRoA:
+    """The :class:`EmpiricalRoA` of the final grid's flags."""
+    invalid = np.zeros_like(conv)
+    for k in checks:
+        invalid |= bad[k]
+    valid = conv & ~invalid
     box_vol = float(np.prod(box[:, 1] - box[:, 0]))
-    area = float(conv.mean()) * box_vol
+    c_area, v_area = float(conv.mean()) * box_vol, float(valid.mean()) * box_vol
+    ring = _ring(grid, n)
+    limited = _faces(conv[ring], ring, grid, n)
+    # faces at (or past) the IQC's range |nu| = nu_bound: no valid state lies beyond them
+    lim = _nu_limits(loop, n, phi)
+    past = np.stack([box[:, 0] <= -lim, box[:, 1] >= lim], axis=1)
+    valid_limited = _faces(valid[ring], ring, grid, n) & ~past
+
+    def ratio(a):
+        return ell.volume / a if a > 0 else None
+
     return EmpiricalRoA(
         axes=axes, box=box, mask=conv.reshape((grid,) * n), fraction=float(conv.mean()),
-        area=area, certified_area=ell.volume,
-        certified_to_empirical=ell.volume / area if area > 0 else None,
+        area=v_area, certified_area=ell.volume, certified_to_empirical=ratio(v_area),
         ellipse_points=int(inside.sum()), ellipse_not_converged=int((inside & ~conv).sum()),
+        valid_mask=valid.reshape((grid,) * n), valid_fraction=float(valid.mean()),
+        valid_area=v_area, converged_area=c_area, certified_to_converged=ratio(c_area),
+        ellipse_not_valid=int((inside & conv & ~valid).sum()), valid_checks=checks,
+        invalid_counts={k: int((conv & bad[k]).sum()) for k in checks},
+        box_limited=bool(limited.any()), valid_box_limited=bool(valid_limited.any()),
+        rounds=len(boxes) - 1, boxes=tuple(boxes), max_box=cap,
         seconds=time.perf_counter() - t0)

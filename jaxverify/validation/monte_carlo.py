@@ -278,8 +278,15 @@ class _Progress:
     parts: tuple  # (x0s, flags, summary) per chunk, with keep_runs
 
 
-def _chunk_flags(s, *, diverge_bound, nu, pb, phi, u_max):
-    """``{name: (flag, value)}`` of one chunk's summary ``s`` (NumPy, leading ``(V, c)``)."""
+def _chunk_flags(s, *, diverge_bound, nu, pb, phi, u_max, held=False, u_bound=None,
+                 u_sat=None):
+    """``{name: (flag, value)}`` of one chunk's summary ``s`` (NumPy, leading ``(V, c)``).
+
+    ``held``: the ``preactivation`` check at the held states only (the network's inputs,
+    where the proof applies the local sectors; :func:`monte_carlo` checks every ``x(k)``).
+    ``u_bound`` ``(m,)``: also ``u_bound``, the applied ``|u| = min(|u_raw|, u_sat)``
+    (``u_sat = net.u_max``, None: no saturation) against the certificate's bound.
+    """
     fin = np.asarray(s.finite)
     with np.errstate(invalid="ignore"):
         big = np.where(fin, np.max(np.asarray(s.max_abs_x, np.float64), axis=-1), np.inf)
@@ -291,11 +298,17 @@ def _chunk_flags(s, *, diverge_bound, nu, pb, phi, u_max):
         m = np.max(np.asarray(s.max_abs_x)[..., idx] * scale, axis=-1)
         out["x1_range"] = (m > phi, m - phi)
     if pb is not None:
-        exc = np.max(np.asarray(s.max_abs_preact1) - pb, axis=-1)
+        pre = s.max_abs_preact1_held if held else s.max_abs_preact1
+        exc = np.max(np.asarray(pre) - pb, axis=-1)
         out["preactivation"] = (exc > 0, exc)
     if u_max is not None:
         exc = np.max(np.asarray(s.max_abs_u), axis=-1) - u_max
         out["input_limit"] = (exc > 0, exc)
+    if u_bound is not None:
+        u = np.asarray(s.max_abs_u, np.float64)
+        u = u if u_sat is None else np.minimum(u, float(u_sat))
+        exc = np.max(u - u_bound, axis=-1)
+        out["u_bound"] = (exc > 0, exc)
     min_a = np.asarray(s.min_alpha)
     out["alpha_negative"] = (min_a < 0, -min_a)
     return out
@@ -324,7 +337,7 @@ def chunk_bytes(loop, net, chunk: int, n_varthetas: int) -> int:
     n, z, m = loop.n, loop.z, net.m
     a1 = net.weights[0].shape[0]
     widths = sum(int(w.shape[0]) for w in net.weights)
-    summary = 2 * n + z + a1 + m + 4
+    summary = 2 * n + z + 2 * a1 + m + 4
     device = 4 * (z + 2 * n + 3 * m + a1 + widths + 4)
     return int(chunk) * 8 * (device + 2 * int(n_varthetas) * summary + 2 * n)
 

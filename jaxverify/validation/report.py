@@ -12,8 +12,10 @@ This module checks all of them on simulations, separately (the first two live in
   ``vartheta`` of the certified range, summary-mode rollouts, chunk by chunk; counts divergence,
   non-convergence within ``steps`` and each premise violation, with the worst examples
   re-simulated in full to find the step;
-* :func:`~jaxverify.validation.empirical_roa.empirical_roa`: a grid over a box around ``E``; the converged fraction gives an
-  empirical RoA area and the certificate's conservatism ``area(E) / empirical area``;
+* :func:`~jaxverify.validation.empirical_roa.empirical_roa`: a grid over a box grown from
+  around ``E`` until its boundary no longer converges; the converged set and the valid set
+  (converged, every premise kept) give empirical RoA areas and the certificate's conservatism
+  ``area(E) / valid area``;
 * :func:`~jaxverify.validation.falsify.falsify`: gradient ascent on violation scores from many starts;
 * :func:`validate_certificate`: all three for a :class:`~jaxverify.certificates.result.
   Certificate`, with the trigger and bounds built from the certificate;
@@ -41,7 +43,7 @@ from jaxverify.certificates.schemes import need, trigger_from_certificate
 from jaxverify.errors import CertificateFormatError
 from jaxverify.simulate import CONVERGE_TOL
 from jaxverify.validation.diagnosis import diagnose_examples, diagnosis_note, diagnosis_summary
-from jaxverify.validation.empirical_roa import EmpiricalRoA, empirical_roa
+from jaxverify.validation.empirical_roa import ROA_MAX_ROUNDS, EmpiricalRoA, empirical_roa
 from jaxverify.validation.falsify import FalsifierReport
 from jaxverify.validation.falsify import falsify as run_falsifier
 from jaxverify.validation.monte_carlo import (
@@ -133,7 +135,8 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
                          learning_rate: float = 0.05, converge_tol: float = CONVERGE_TOL,
                          chunk_size: int | None = None, n_worst: int = 3,
                          n_trajectories: int = 8, progress: bool = False,
-                         diagnose: bool = False) -> ValidationReport:
+                         diagnose: bool = False, roa_max_box=None,
+                         roa_rounds: int = ROA_MAX_ROUNDS) -> ValidationReport:
     """Monte-Carlo, empirical RoA (``grid = 0``: skipped) and falsifier for a certificate;
     with ``diagnose``, also :func:`diagnose_examples` of their counterexamples (``steps``
     steps each; off by default: one NumPy simulation per example).
@@ -142,6 +145,10 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
     ``P1`` its upper-left ``n x n`` block, ``p_bar = settings["delta_rho"]`` (one radius for every
     first-layer neuron, or one each), ``phi = loop.plant.nu_bound``; the input limit ``net.u_max`` is
     checked unless ``settings["saturation"] == "modelled"``. ``xi(0) = 0``, ``alpha(0) = 0``.
+    The empirical RoA's valid set checks the same premises (the region at the held states) and
+    the applied ``|u| <= settings["u_bound"]`` where recorded; its box grows up to
+    ``roa_max_box`` for at most ``roa_rounds`` rounds
+    (:func:`~jaxverify.validation.empirical_roa.empirical_roa`'s ``max_box``, ``max_rounds``).
 
     Raises:
         CertificateFormatError: a needed field is missing or does not fit the loop.
@@ -192,9 +199,13 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
     phase, t_phase = "empirical_roa", time.perf_counter()
     try:
         if grid:
+            u_bound = cert.settings.get("u_bound")
             parts["roa"] = empirical_roa(
                 loop, net, trigger, P1, grid=grid, steps=steps, varthetas=varthetas,
-                converge_tol=converge_tol, chunk_size=chunk_size, progress=progress)
+                converge_tol=converge_tol, chunk_size=chunk_size, progress=progress,
+                max_box=roa_max_box, max_rounds=roa_rounds, p_bar=p_bar, phi=phi,
+                u_max_assumed=u_max, u_bound=None if u_bound is None else
+                np.asarray(u_bound, np.float64))
             times["empirical_roa_s"] = parts["roa"].seconds
         phase, t_phase = "falsifier", time.perf_counter()
         if falsify:
@@ -263,11 +274,13 @@ def figure_data(report: ValidationReport, cert: Certificate, net) -> dict:
     ces = np.unique(np.asarray(x0s, np.float64).reshape(-1, n), axis=0)
     ratio = None if roa is None else roa.certified_to_empirical
     title = (f"{report.scheme}, {cert.profile}: converged fraction {mc.converged_fraction:.4f}, "
-             f"certified/empirical area {'n/a' if ratio is None else f'{ratio:.3g}'}")
+             f"certified/valid area {'n/a' if ratio is None else f'{ratio:.3g}'}")
     tr = mc.trajectories
     hidden = len(net.weights) >= 2
     return {"P1": P1, "roa_axes": None if roa is None else roa.axes,
             "roa_mask": None if roa is None else roa.mask,
+            "roa_valid_mask": None if roa is None else roa.valid_mask,
+            "roa_box": None if roa is None else roa.box,
             "x": None if tr is None else tr.x,
             "transmitted": None if tr is None else tr.transmitted,
             "W1": np.asarray(net.weights[0]) if hidden else None,

@@ -52,7 +52,8 @@ def test_validate_cli_on_a_stable_loop(tmp_path, capsys, x64):
     assert code == 0, out
     first = out.splitlines()[0]  # the size of the run, before it starts
     assert first.startswith("validate: 200 samples x 2 varthetas x 300 steps = 1.2e+05 "
-                            "trajectory-steps (+ 81 grid points: 4.86e+04), about "), first
+                            "trajectory-steps (+ 81 grid points and up to 10 x 32 boundary "
+                            "points growing the box: 2.41e+05), about "), first
     assert first.endswith(" MiB per chunk of 100"), first
     report = json.loads(out_path.read_text())
     assert report["samples"] == 200 and report["diverged"] == 0
@@ -246,3 +247,63 @@ def test_validate_cli_short_steps_are_not_converged(tmp_path, capsys, x64):
     assert doc["not_converged_detail"]["count"] == nc
     assert f"not converged {nc} (finite, above 0.001 after 30 steps), diverged 0" in out
     assert f"FAILED: {nc} of 400 runs: not converged within 30 steps" in out.splitlines()
+
+
+@pytest.mark.parametrize("argv,flag,expected", [
+    (("--roa-max-box", "abc"), "--roa-max-box", "LO:HI"),
+    (("--roa-max-box", "0"), "--roa-max-box", "number > 0"),
+    (("--roa-max-box=-1:1",), "--roa-max-box", "2 LO:HI pairs"),
+    (("--roa-max-box=1:0,-1:1",), "--roa-max-box", "LO < HI"),
+    (("--roa-max-box=-1:1,-1:1:2",), "--roa-max-box", "LO:HI"),
+    (("--roa-rounds", "-1"), "--roa-rounds", "integer >= 0"),
+    (("--roa-rounds", "0", "--roa-max-box", "3"), "--roa-max-box", "--roa-rounds >= 1"),
+])
+def test_validate_cli_rejects_bad_roa_flags(tmp_path, capsys, x64, argv, flag, expected):
+    """One line naming the flag and what was expected; exit 2, nothing simulated or written."""
+    out_path = tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path)),
+                 "--trust-certificate", "--samples", "10", "--steps", "10", "--grid", "5",
+                 *argv, "--json", str(out_path)])
+    captured = capsys.readouterr()
+    assert code == EXIT_USAGE, captured
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and f"error: {flag}:" in lines[0] and expected in lines[0], lines
+    assert "monte_carlo" not in captured.err and not out_path.exists()
+
+
+@pytest.mark.parametrize("argv", [(), ("--roa-rounds", "0"), ("--roa-max-box", "3")])
+def test_validate_cli_roa_box(tmp_path, capsys, x64, argv):
+    """The summary line gives both areas, the box and box_limited; --roa-rounds 0 keeps the
+    fixed 1.5x box, --roa-max-box 3 stops the growth at 3 times the ellipse's bounding box;
+    the stable LQR loop converges on all of it, so the box limits the converged set."""
+    cert_path, out_path = _stable_certificate(tmp_path), tmp_path / "report.json"
+    code = main(["validate", "--certificate", str(cert_path), "--trust-certificate",
+                 "--samples", "50", "--steps", "300", "--grid", "7", "--chunk-size", "100",
+                 *argv, "--json", str(out_path)])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    roa = json.loads(out_path.read_text())["empirical_roa"]
+    P1 = np.asarray(json.loads(cert_path.read_text())["variables"]["P"])[:2, :2]
+    half = np.sqrt(np.diag(np.linalg.inv(P1)))
+    if argv == ("--roa-rounds", "0"):
+        assert roa["rounds"] == 0 and roa["max_box"] is None
+        np.testing.assert_allclose(np.asarray(roa["box"])[:, 1], 1.5 * half)
+    elif argv:
+        np.testing.assert_allclose(np.asarray(roa["max_box"])[:, 1], 3 * half)
+        np.testing.assert_allclose(np.asarray(roa["box"])[:, 1], 3 * half)
+    else:
+        assert roa["rounds"] >= 1
+        np.testing.assert_allclose(roa["max_box"][0], [-0.73, 0.73])  # phi of the certificate
+    assert roa["box_limited"] is True
+    line, = [ln for ln in out.splitlines() if ln.startswith("empirical RoA: ")]
+    assert f"valid area {roa['valid_area']:.4g} (converged area {roa['converged_area']:.4g})" \
+        in line
+    assert f"after {roa['rounds']} rounds, box_limited True" in line
+
+
+def test_validate_cli_roa_defaults_match_the_library():
+    cli_validate = importlib.import_module("jaxverify.cli.validate")
+    lib = importlib.import_module("jaxverify.validation.empirical_roa")
+
+    assert cli_validate.ROA_MAX_ROUNDS == lib.ROA_MAX_ROUNDS
+    assert cli_validate.ROA_MAX_SCALE == lib.ROA_MAX_SCALE

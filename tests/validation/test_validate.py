@@ -213,7 +213,7 @@ def test_empirical_roa(setup):
     loop, K, ellipse = setup
     P1 = ellipse(SMALL_X1)
     roa = empirical_roa(loop, network_from_weights([-K]), DynamicEventTrigger(1, **ETC),
-                                 P1, grid=9, steps=STEPS, varthetas=[1, 2])
+                                 P1, grid=9, steps=STEPS, varthetas=[1, 2], max_rounds=0)
     assert roa.mask.shape == (9, 9) and roa.fraction == 1.0
     assert roa.area == pytest.approx(np.prod(roa.box[:, 1] - roa.box[:, 0]))
     assert roa.certified_to_empirical == pytest.approx(roa.certified_area / roa.area)
@@ -298,7 +298,9 @@ def test_validate_certificate_json(setup):
         assert k in doc
     for k in ("x1_range", "preactivation", "input_limit"):
         assert {"count", "fraction", "worst"} <= set(doc["premise_violations"][k])
-    assert {"area", "certified_to_empirical"} <= set(doc["empirical_roa"])
+    assert {"area", "certified_to_empirical", "valid_area", "converged_area", "box_limited",
+            "rounds"} <= set(doc["empirical_roa"])
+    assert doc["empirical_roa"]["valid_checks"] == ["x1_range", "alpha_negative"]  # phi: 0.73
     assert {"best_violation", "counterexamples"} <= set(doc["falsifier"])
     assert doc["samples"] == 100 and doc["varthetas"] == [1, 2] and doc["runs"] == 200
     assert doc["diverged"] == 0 and doc["premise_violations"]["x1_range"]["count"] == 0
@@ -391,6 +393,28 @@ def test_plot_validation_draws_each_part(tmp_path):
 
     with pytest.raises(ShapeError, match="mask"):
         plot_validation(P1, roa_axes=axes, roa_mask=mask[:-1])
+
+    # both sets: valid (a subset of converged) darker, drawn as a third level; the grid box
+    valid = mask & (np.abs(X1) <= 0.5)
+    box = np.array([[-1.0, 1.0], [-2.0, 2.0]])
+    both = plot_validation(P1, roa_valid_mask=valid, roa_box=box, **kw)
+    ax, = both.axes
+    mesh, = [c for c in ax.collections if isinstance(c, QuadMesh)]
+    level = np.asarray(mesh.get_array()).reshape(mask.T.shape)
+    np.testing.assert_array_equal(level, (mask.astype(float) + valid).T)
+    colours = mesh.cmap(mesh.norm(np.array([0.0, 1.0, 2.0])))
+    assert len({tuple(c) for c in colours}) == 3 and colours[2][1] < colours[1][1]  # darker
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any(t.startswith("grid: valid") and f"{valid.mean():.1%}" in t for t in labels)
+    assert any(t.startswith("grid: converged") for t in labels) and "grid box" in labels
+    rect, = [p for p in ax.patches if p.get_label() == "grid box"]
+    np.testing.assert_allclose([rect.get_x(), rect.get_y(), rect.get_width(), rect.get_height()],
+                               [-1.0, -2.0, 2.0, 4.0])
+    assert ax.get_xlim()[0] < -1.0 and ax.get_xlim()[1] > 1.0  # the box's outline is inside
+    with pytest.raises(ShapeError, match="valid mask"):
+        plot_validation(P1, roa_valid_mask=valid[:-1], **kw)
+    with pytest.raises(ShapeError, match="roa_box"):
+        plot_validation(P1, roa_box=box[:1], **kw)
     with pytest.raises(ShapeError, match="P1"):
         plot_validation(np.eye(3))
 
@@ -407,6 +431,9 @@ def test_figure_data_of_a_validation(setup):
         data = figure_data(rep, _certificate(P1), network_from_weights([gain]))
         np.testing.assert_array_equal(data["P1"], P1)
         assert data["roa_mask"].shape == (9, 9) and len(data["roa_axes"]) == 2
+        assert data["roa_valid_mask"].shape == (9, 9)
+        assert not np.any(data["roa_valid_mask"] & ~data["roa_mask"])
+        np.testing.assert_array_equal(data["roa_box"], rep.empirical_roa.box)
         assert data["x"].shape == (8, STEPS + 1, 2) and data["transmitted"].shape == (8, STEPS)
         assert data["W1"] is None and data["p_bar"] is None and data["phi"] == PHI
         assert data["title"].startswith("etc, sound: converged fraction")
