@@ -122,6 +122,8 @@ SETTINGS = (
     ("region_radii", str, "shared", None, "certified: shared (one delta_rho) or per-neuron "
                                           "(one radius p_bar_j per first-layer neuron)"),
     ("delta_rho", float, 0.1, None, "certificate: first-layer pre-activation radius"),
+    ("bounds", str, "crown", None, "certificate: pre-activation intervals by crown (over the "
+                                   "region polytope) or ibp"),
     ("vartheta_min", int, 1, None, "certificate: smallest check interval"),
     ("vartheta_max", int, 5, None, "certificate: largest check interval"),
     ("eps1", float, 0.003, None, "certificate: trigger eps1 (initial value when trained)"),
@@ -289,6 +291,8 @@ def _check(cfg: dict) -> None:
     if cfg["region_radii"] not in ("shared", "per-neuron"):
         raise CLIError("--region-radii", f"expected shared or per-neuron, got "
                                          f"{cfg['region_radii']!r}")
+    if cfg["bounds"] not in ("crown", "ibp"):
+        raise CLIError("--bounds", f"expected crown or ibp, got {cfg['bounds']!r}")
     if cfg["term"] not in ("logdet", "trace"):
         raise CLIError("--term", f"expected logdet or trace, got {cfg['term']!r}")
     if cfg["activation"] not in ACTIVATIONS:
@@ -339,7 +343,7 @@ def _cert_settings(cfg: dict):
     return CertificateSettings(delta_rho=cfg["delta_rho"], vartheta_min=cfg["vartheta_min"],
                                vartheta_max=cfg["vartheta_max"], eps1=cfg["eps1"],
                                eps2=cfg["eps2"], mu=cfg["mu"], g=cfg["g"],
-                               xi_ratio=cfg["xi_ratio"])
+                               xi_ratio=cfg["xi_ratio"], bounds=cfg["bounds"])
 
 
 class _Interrupts:

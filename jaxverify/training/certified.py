@@ -65,6 +65,8 @@ class CertificateSettings:
         xi_ratio: ``Xi_1 >= xi_ratio Xi_2`` (None: free; the trigger then fires at every check).
         phi: the range ``|x_1| <= phi`` of the plant's IQC.
         with_sector: stack the pointwise sector IQC on the off-by-one IQC.
+        bounds: ``"crown"`` (the sound default) or ``"ibp"``: the pre-activation intervals
+            behind the local sectors (:func:`~jaxverify.certificates.problem.network_model`).
     """
 
     delta_rho: float | tuple[float, ...] = 0.1
@@ -77,6 +79,7 @@ class CertificateSettings:
     xi_ratio: float | None = 0.1
     phi: float = 0.73
     with_sector: bool = True
+    bounds: str = "crown"
 
     def loop(self) -> Loop:
         """The pendulum loop with the sound off-by-one filter."""
@@ -91,7 +94,7 @@ class CertificateSettings:
             vartheta_min=self.vartheta_min,
             vartheta_max=self.vartheta_max, eps1=self.eps1 if eps1 is None else eps1,
             eps2=self.eps2 if eps2 is None else eps2, mu=self.mu, g=self.g, profile="sound",
-            xi_ratio=self.xi_ratio)
+            xi_ratio=self.xi_ratio, bounds=self.bounds)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -42,7 +42,7 @@ def certify(net: Network, cert: CertificateSettings, *, objective: str = "logdet
             cert.loop(), net, delta_rho=cert.delta_rho, vartheta_min=cert.vartheta_min,
             vartheta_max=cert.vartheta_max, eps1=cert.eps1, eps2=cert.eps2, mu=cert.mu,
             g=cert.g, profile="sound", objective=objective, options=options,
-            xi_ratio=cert.xi_ratio, weights_path=weights_path)
+            xi_ratio=cert.xi_ratio, bounds=cert.bounds, weights_path=weights_path)
 
 
 def search_delta_rho(net: Network, cert: CertificateSettings, *, lo: float = 0.01,

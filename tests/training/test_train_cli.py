@@ -75,11 +75,15 @@ def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, m
     assert [r["step"] for r in log] == list(range(1, QUICK_STEPS + 1))
     # the same steps as the uninterrupted run
     whole = _lines(done / "log.jsonl")
-    assert log[-1]["area"] == pytest.approx(whole[-1]["area"], rel=1e-6)
+    for key in ("status", "area", "term"):  # status and values (area None when not verified)
+        got, want = log[-1][key], whole[-1][key]
+        assert got == (want if isinstance(want, str) or want is None
+                       else pytest.approx(want, rel=1e-6)), key
 
 
 @pytest.mark.parametrize("argv, config, flag", [
     (["--lam", "-1"], None, "--lam"),
+    (["--bounds", "alpha"], None, "--bounds"),
     (["--widths", "8,0"], None, "--widths"),
     (["--eps1", "2"], None, "--eps1"),
     (["--stage", "final"], None, "--stage"),
