@@ -12,14 +12,24 @@ IBP and build included) is timed in the same process after the paper's row (skip
 ``--no-grid``). Networks other than the paper's are random bias-free tanh
 networks (seeded), so their SDPs may be infeasible: the time to decide that is measured too.
 Writes benchmarks/results/sdp_solve[_quick].json and .png.
+
+Two more measurements (``rows``, the table of benchmarks/run.py, runs them; ``--sound`` here):
+the sound profile's certificate as ``jaxverify certify --scheme etc --profile sound
+--with-sector --delta-rho 0.1`` solves it (IBP, build, solve, check; warm, in this process)
+with the IPM's Nesterov-Todd direction against its previous HKM direction, alternating; and
+``jaxverify certify`` as a fresh process (wall clock), first with an empty compilation cache,
+then with the cache that run filled.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,17 +37,31 @@ import jax
 import numpy as np
 
 from jaxverify import find_pendulum_weights, load_weights, network_from_weights, pendulum
-from jaxverify.certificates import build_event_triggered
+from jaxverify.certificates import build_event_triggered, certify_event_triggered
 from jaxverify.certificates.objectives import p1_weight
 from jaxverify.sdp import CLARABEL_TOLERANCES, SolverOptions, solve, trace_objective
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _rows import row, seconds  # noqa: E402
 SETTINGS = dict(delta_rho=0.35, delta_sigma=1.0, vartheta_min=1, vartheta_max=5, eps1=0.003,
                 eps2=0.002, profile="paper")
 """The paper's example (Section 5): the paper profile, as the paper's own code solves it."""
 IPM = SolverOptions(solver="IPM", fallback=None, eps=1e-5, nonstrict_eps=1e-6)
 CLARABEL = SolverOptions(solver="CLARABEL", fallback=None, eps=1e-5, nonstrict_eps=1e-6,
                          solver_kwargs=CLARABEL_TOLERANCES)  # Clarabel's own defaults
+HKM = SolverOptions(solver="IPM", fallback=None, eps=1e-5, nonstrict_eps=1e-6,
+                    solver_kwargs={"direction": "hkm"})
+"""The IPM's direction before the Nesterov-Todd one (same BLAS threads: one)."""
+HKM_THREADS = SolverOptions(solver="IPM", fallback=None, eps=1e-5, nonstrict_eps=1e-6,
+                            solver_kwargs={"direction": "hkm", "blas_threads": None})
+"""The IPM as it was before: HKM, and NumPy / SciPy's BLAS threads left as they are."""
+SOUND = dict(delta_rho=0.1, vartheta_min=1, vartheta_max=5, eps1=0.003, eps2=0.002,
+             profile="sound")
+"""``jaxverify certify --scheme etc --profile sound --with-sector --delta-rho 0.1``."""
+SOUND_ARGS = ("--scheme", "etc", "--profile", "sound", "--with-sector", "--delta-rho", "0.1")
+PAPER_ARGS = ("--scheme", "etc", "--profile", "paper", "--delta-rho", "0.35", "--delta-sigma",
+              "1.0", "--vartheta-min", "1", "--vartheta-max", "5")
 
 
 def random_network(width: int, depth: int, seed: int = 0):
@@ -92,6 +116,142 @@ def grid_row(net) -> dict:
                            "wall_s": time.perf_counter() - t})
     return {"points": points, "wall_s": time.perf_counter() - t0,
             "verified": sum(p["status"] == "verified" for p in points)}
+
+
+def _certify(loop, net, options) -> dict:
+    t0 = time.perf_counter()
+    cert = certify_event_triggered(loop, net, **SOUND, options=options)
+    wall = time.perf_counter() - t0
+    t = cert.timings
+    return {"status": cert.status.value, "ipm_status": cert.solver.get("ipm_status"),
+            "iterations": cert.solver.get("iterations"), "objective": cert.objective,
+            "build_s": t["build_s"], "solve_s": t["solve_s"], "check_s": t["check_s"],
+            "total_s": t["build_s"] + t["solve_s"] + t["check_s"], "wall_s": wall}
+
+
+def sound_profile(net, repeats: int, old_threads: bool = False) -> dict:
+    """The sound profile's certificate (:data:`SOUND`, with the sector IQC) in this process:
+    one cold run (compiles), then ``repeats`` warm runs of each IPM setting, alternating. The
+    previous IPM (HKM) and, with ``old_threads``, the previous IPM with the BLAS threads as
+    they are (minutes on a loaded 2-core machine)."""
+    configs = {"NT": IPM, "HKM": HKM, **({"HKM, BLAS threads": HKM_THREADS} if old_threads
+                                         else {})}
+    with jax.enable_x64(True):
+        loop = pendulum(profile="sound", with_sector=True)
+        cold = _certify(loop, net, IPM)
+        runs = {name: [] for name in configs}
+        for _ in range(repeats):
+            for name, options in configs.items():
+                runs[name].append(_certify(loop, net, options))
+    med = {name: {k: statistics.median(r[k] for r in rs) for k in
+                  ("build_s", "solve_s", "check_s", "total_s", "wall_s")}
+           for name, rs in runs.items()}
+    return {"settings": SOUND, "with_sector": True, "cold": cold, "runs": runs,
+            "warm_median": med}
+
+
+def one_shot(args, repeats: int) -> dict:
+    """``jaxverify certify ARGS --json`` as fresh processes (``python -m jaxverify.cli``,
+    wall clock): the first with an empty compilation cache (``JAXVERIFY_CACHE_DIR``), then
+    ``repeats`` with the cache it filled. Also the time of ``import jaxverify.cli`` alone."""
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "JAXVERIFY_CACHE_DIR": str(Path(tmp) / "xla"),
+               "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [
+                   os.environ.get("PYTHONPATH")])])}
+        env.pop("XLA_FLAGS", None)  # as a user runs it (run.py sets it for the rollouts)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import jaxverify.cli"], env=env, check=True)
+        import_s = time.perf_counter() - t0
+        for i in range(1 + repeats):
+            out = Path(tmp) / f"cert{i}.json"
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "jaxverify.cli", "certify", *args,
+                                   "--json", str(out)], env=env, capture_output=True,
+                                  text=True, cwd=ROOT)
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                raise SystemExit(f"jaxverify certify exited {proc.returncode}: {proc.stderr}")
+            cert = json.loads(out.read_text())
+            cached = sum(1 for f in (Path(tmp) / "xla").rglob("*") if f.is_file())
+            runs.append({"wall_s": wall, "status": cert["status"], "cache_files": cached,
+                         "ipm_status": cert["solver"].get("ipm_status"),
+                         "iterations": cert["solver"].get("iterations"),
+                         "objective": cert["objective"],
+                         **{k: cert["timings"][k] for k in ("build_s", "solve_s", "check_s")}})
+    warm = statistics.median(r["wall_s"] for r in runs[1:])
+    return {"cli": "jaxverify certify " + " ".join(args), "import_s": import_s,
+            "cold": runs[0], "warm": runs[1:], "warm_wall_s_median": warm}
+
+
+ROWS = ("SDP solve time: Clarabel / IPM",
+        "sound-profile certify, warm build+solve+check: HKM / NT",
+        "jaxverify certify one-shot wall: cold / warm compilation cache")
+"""The rows of :func:`rows` (benchmarks/run.py)."""
+
+
+def _breakdown(r: dict) -> str:
+    rest = r["wall_s"] - r["build_s"] - r["solve_s"] - r["check_s"]
+    return (f"{seconds(r['wall_s'])} = build {r['build_s']:.2f} + solve {r['solve_s']:.2f} + "
+            f"check {r['check_s']:.2f} + import, IBP, tracing {rest:.2f} s")
+
+
+def _paper_net():
+    weights = find_pendulum_weights()
+    if weights is None:
+        raise SystemExit("the paper's weights were not found")
+    return load_weights(weights, u_max=0.7)
+
+
+def _base(quick: bool) -> str:
+    return "python benchmarks/sdp_solve.py" + (" --quick" if quick else "")
+
+
+def clarabel_row(quick: bool) -> dict:
+    """Quick: a random 8 x 8 network; full: the paper's (Clarabel takes minutes)."""
+    net, label = (random_network(8, 2), "random 8x8") if quick else (_paper_net(), "paper 32x32")
+    ipm = measure(net, IPM, 1 if quick else 3)
+    clarabel = measure(net, CLARABEL, 0 if quick else 1)  # its first solve compiles nothing
+    w_ipm, w_cl = ipm["warm_median"], clarabel["warm_median"] or clarabel["cold"]
+    return row(ROWS[0], w_cl["solve_s"] / w_ipm["solve_s"],
+               f"{label}, Theorem 1 (paper profile): IPM {seconds(w_ipm['solve_s'])} "
+               f"({ipm['cold']['status']}, {ipm['cold']['iterations']} it), Clarabel "
+               f"{seconds(w_cl['solve_s'])} ({clarabel['cold']['status']}, "
+               f"{clarabel['cold']['iterations']} it), warm solves", _base(quick),
+               {"network": label, "ipm": ipm, "clarabel": clarabel})
+
+
+def sound_row(quick: bool) -> dict:
+    """Quick: 1 warm run of each direction; full: 3, and the previous IPM with its BLAS
+    threads."""
+    sound = sound_profile(_paper_net(), 1 if quick else 3, old_threads=not quick)
+    med = sound["warm_median"]
+    last = {name: rs[-1] for name, rs in sound["runs"].items()}
+    extra = ""
+    if "HKM, BLAS threads" in med:
+        extra = (f"; HKM with the BLAS threads as they were (the previous IPM): "
+                 f"{seconds(med['HKM, BLAS threads']['total_s'])}")
+    return row(ROWS[1], med["HKM"]["total_s"] / med["NT"]["total_s"],
+               f"build + solve + check: NT {seconds(med['NT']['total_s'])} "
+               f"({last['NT']['ipm_status']}, {last['NT']['iterations']} it, trace P1 "
+               f"{last['NT']['objective']:.4f}), HKM {seconds(med['HKM']['total_s'])} "
+               f"({last['HKM']['ipm_status']}, {last['HKM']['iterations']} it, trace P1 "
+               f"{last['HKM']['objective']:.4f}){extra}", _base(quick), sound)
+
+
+def cli_row(quick: bool) -> dict:
+    """Quick: the paper profile's command (the shorter solve), 1 warm run; full: the sound
+    profile's, 2 warm runs."""
+    cli = one_shot(PAPER_ARGS if quick else SOUND_ARGS, 1 if quick else 2)
+    return row(ROWS[2], cli["cold"]["wall_s"] / cli["warm_wall_s_median"],
+               f"{' '.join(cli['cli'].split()[2:])}: cold {_breakdown(cli['cold'])}; warm "
+               f"{_breakdown(cli['warm'][-1])}; import jaxverify.cli alone "
+               f"{seconds(cli['import_s'])}", cli["cli"], cli)
+
+
+def rows(quick: bool) -> list[dict]:
+    """The table rows of benchmarks/run.py (:data:`ROWS`)."""
+    return [clarabel_row(quick), sound_row(quick), cli_row(quick)]
 
 
 def table(rows: list[dict]) -> str:
@@ -151,14 +311,20 @@ def main() -> int:
     parser.add_argument("--no-clarabel-paper", action="store_true",
                         help="skip Clarabel on the paper's network (minutes)")
     parser.add_argument("--no-grid", action="store_true", help="skip the 9-point paper grid")
+    parser.add_argument("--sound", action="store_true",
+                        help="only the sound profile (NT vs HKM) and the one-shot CLI timings")
     args = parser.parse_args()
+    if args.sound:
+        for r in (sound_row(args.quick), cli_row(args.quick)):
+            print(f"{r['name']}: {r['ratio']:.3g}x  {r['detail']}")
+        return 0
     weights = find_pendulum_weights()
     if weights is None:
         print("the paper's weights were not found", file=sys.stderr)
         return 2
     widths, depths = ((8,), ()) if args.quick else ((16, 32, 64, 128), (3, 4))
     repeats = 1 if args.quick else args.repeats
-    rows = []
+    done = []
     out = ROOT / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
     stem = "sdp_solve_quick" if args.quick else "sdp_solve"
@@ -170,8 +336,8 @@ def main() -> int:
         big = extra.get("width", 0) * extra.get("depth", 0) > 64  # beyond the paper's size
         result = measure(net, IPM if solver == "IPM" else CLARABEL,
                          (min(repeats, 2) if big else repeats) if solver == "IPM" else 1)
-        rows.append({"network": name, "solver": solver, "result": result, **extra})
-        partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": rows,
+        done.append({"network": name, "solver": solver, "result": result, **extra})
+        partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": done,
                                        "complete": False}, indent=1, default=float))
         print(f"{name} {solver}: {result['cold']['status']} cold {result['cold']['total_s']:.2f} s"
               f" warm {result['warm_median'].get('total_s', float('nan')):.2f} s"
@@ -194,14 +360,14 @@ def main() -> int:
         net = random_network(32, d)
         run(f"random 32^{d}", net, "IPM", sweep="depth", width=32, depth=d)
     if not args.quick:  # depth 2 at width 32 closes the depth sweep
-        rows += [{**r, "sweep": "depth"} for r in rows
+        done += [{**r, "sweep": "depth"} for r in done
                  if r.get("sweep") == "width" and r["width"] == 32 and r["solver"] == "IPM"]
-    text = table([r for r in rows if not (r.get("sweep") == "depth" and r["depth"] == 2)])
+    text = table([r for r in done if not (r.get("sweep") == "depth" and r["depth"] == 2)])
     print(text)
-    partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": rows,
+    partial.write_text(json.dumps({"command": command, "settings": SETTINGS, "rows": done,
                                    "paper_grid": grid, "table": text, "complete": True},
                                   indent=1, default=float))
-    plot(rows, out / f"{stem}.png")
+    plot(done, out / f"{stem}.png")
     print(f"wrote {out / f'{stem}.json'} and {out / f'{stem}.png'}")
     return 0
 

@@ -27,6 +27,8 @@ from jaxverify.cli import main as cli_main
 from jaxverify.training import CertificateSettings, CertifiedSettings, certified_training
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _rows import row, seconds  # noqa: E402
 
 
 def _pipeline(quick: bool) -> dict:
@@ -78,6 +80,30 @@ def _paper_outer_steps(count: int) -> dict | None:
             "warm_sensitivity_s_median": statistics.median(r["sensitivity_s"]
                                                            for r in records[1:]),
             "areas": [r["area"] for r in records]}
+
+
+ROWS = ("certified-training outer step: first / warm",)
+"""The rows of :func:`rows` (benchmarks/run.py)."""
+
+
+def rows(quick: bool) -> list[dict]:
+    """The table row of benchmarks/run.py: the first outer step of certified training on the
+    paper's network (it compiles) over the median of the warm ones. Quick: 3 outer steps and
+    no ``jaxverify train`` pipeline (tests/training/test_train_cli.py runs ``train --quick``
+    already); full: the full pipeline's stage times too."""
+    steps = _paper_outer_steps(3 if quick else 6)
+    if steps is None:
+        raise SystemExit("the paper's weights were not found")
+    data = {"paper_outer_steps": steps}
+    if not quick:
+        data["pipeline"] = _pipeline(False)
+    warm = steps["warm_step_s_median"]
+    return [row(ROWS[0], steps["first_step_s"] / warm,
+                f"first {seconds(steps['first_step_s'])}, warm {seconds(warm)} (SDP "
+                f"{seconds(steps['warm_solve_s_median'])} + dual gradient "
+                f"{seconds(steps['warm_sensitivity_s_median'])}); areas "
+                + ", ".join(f"{a:.3f}" for a in steps["areas"]),
+                "python benchmarks/training.py" + (" --quick" if quick else ""), data)]
 
 
 def main() -> int:

@@ -22,11 +22,65 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jaxverify import (  # noqa: E402
-    DynamicEventTrigger, find_pendulum_weights, load_weights, monte_carlo, pendulum,
+    DynamicEventTrigger, find_pendulum_weights, load_weights, monte_carlo, pendulum, rollout_batch,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _rows import rate, row, seconds  # noqa: E402
 P1 = np.array([[20.0, 1.5], [1.5, 0.5]])  # an ellipse with |x1| <= ~0.3, |x2| <= ~1.9
+
+
+ROWS = ("validation time: Monte-Carlo / bare rollouts",)
+"""The rows of :func:`rows` (benchmarks/run.py)."""
+
+
+def measure(samples: int, steps: int, vartheta: int = 4, dtype: str = "float32") -> dict:
+    """Monte-Carlo validation of ``samples`` states x ``steps`` steps, then the same states as
+    bare summary-mode rollouts (``rollout_batch``, same chunk): validation's own cost is the
+    difference (sampling, the premise and input checks, the counts)."""
+    weights = find_pendulum_weights()
+    if weights is None:
+        raise SystemExit("the paper's weights were not found")
+    chunk = min(samples, 20_000)
+    with jax.enable_x64(dtype == "float64"):
+        loop, net = pendulum(), load_weights(weights, u_max=0.7)
+        trig = DynamicEventTrigger(vartheta=vartheta, eps1=0.003, eps2=0.002, mu=0.05,
+                                   g=500.0, Xi1=np.eye(2), Xi2=np.eye(2))
+        kw = dict(key=jax.random.key(0), steps=steps, boundary_fraction=0.2, p_bar=0.35,
+                  phi=0.73, u_max_assumed=0.7, chunk_size=20_000, progress=True)
+        monte_carlo(loop, net, trig, P1, samples=20_000, **kw)  # compile
+        t0 = time.perf_counter()
+        rep = monte_carlo(loop, net, trig, P1, samples=samples, keep_runs=True, **kw)
+        seconds = time.perf_counter() - t0
+        x0s = np.asarray(rep.x0s).astype(np.asarray(loop.A).dtype)  # as monte_carlo runs them
+        jax.block_until_ready(rollout_batch(loop, net, trig, x0s[:chunk], steps,
+                                            chunk_size=chunk))  # compile
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout_batch(loop, net, trig, x0s, steps, chunk_size=chunk))
+        bare_s = time.perf_counter() - t0
+    rate_mc = samples * steps / seconds
+    return {
+        "command": f"python benchmarks/validate_throughput.py --samples {samples} "
+                   f"--steps {steps} --vartheta {vartheta} --dtype {dtype}",
+        "devices": [str(d) for d in jax.devices()], "samples": samples, "steps": steps,
+        "seconds": seconds, "trajectory_steps_per_s": rate_mc,
+        "bare_rollout_seconds": bare_s, "bare_trajectory_steps_per_s": samples * steps / bare_s,
+        "diverged": rep.diverged.count, "not_converged": rep.not_converged.count,
+        "x1_range": rep.x1_range.count,
+        "preactivation": rep.preactivation.count, "input_limit": rep.input_limit.count,
+    }
+
+
+def rows(quick: bool) -> list[dict]:
+    """The table row of benchmarks/run.py: validation's time over bare rollouts' (>= 1)."""
+    samples, steps = (10_000, 200) if quick else (1_000_000, 2000)
+    r = measure(samples, steps)
+    return [row(ROWS[0], r["seconds"] / r["bare_rollout_seconds"],
+                f"{samples:,} x {steps} steps: validation {seconds(r['seconds'])} "
+                f"({rate(r['trajectory_steps_per_s'])}), bare rollouts "
+                f"{seconds(r['bare_rollout_seconds'])}",
+                r["command"] + (" --quick" if quick else ""), r)]
 
 
 def main() -> int:
@@ -39,31 +93,10 @@ def main() -> int:
     args = parser.parse_args()
     if args.quick:
         args.samples, args.steps = 10_000, 200
-    weights = find_pendulum_weights()
-    if weights is None:
-        print("the paper's weights were not found", file=sys.stderr)
-        return 2
-    with jax.enable_x64(args.dtype == "float64"):
-        loop, net = pendulum(), load_weights(weights, u_max=0.7)
-        trig = DynamicEventTrigger(vartheta=args.vartheta, eps1=0.003, eps2=0.002, mu=0.05,
-                                   g=500.0, Xi1=np.eye(2), Xi2=np.eye(2))
-        kw = dict(key=jax.random.key(0), steps=args.steps, boundary_fraction=0.2, p_bar=0.35,
-                  phi=0.73, u_max_assumed=0.7, chunk_size=20_000, progress=True)
-        monte_carlo(loop, net, trig, P1, samples=20_000, **kw)  # compile
-        t0 = time.perf_counter()
-        rep = monte_carlo(loop, net, trig, P1, samples=args.samples, **kw)
-        seconds = time.perf_counter() - t0
-    rate = args.samples * args.steps / seconds
-    result = {
-        "command": f"python benchmarks/validate_throughput.py --samples {args.samples} "
-                   f"--steps {args.steps} --vartheta {args.vartheta} --dtype {args.dtype}",
-        "devices": [str(d) for d in jax.devices()], "samples": args.samples, "steps": args.steps,
-        "seconds": seconds, "trajectory_steps_per_s": rate,
-        "diverged": rep.diverged.count, "not_converged": rep.not_converged.count,
-        "x1_range": rep.x1_range.count,
-        "preactivation": rep.preactivation.count, "input_limit": rep.input_limit.count,
-    }
-    print(f"{args.samples:,} x {args.steps} ({args.dtype}): {seconds:.1f} s, {rate:,.0f} trajectory-steps/s")
+    result = measure(args.samples, args.steps, args.vartheta, args.dtype)
+    print(f"{args.samples:,} x {args.steps} ({args.dtype}): {result['seconds']:.1f} s, "
+          f"{result['trajectory_steps_per_s']:,.0f} trajectory-steps/s (bare rollouts "
+          f"{result['bare_rollout_seconds']:.1f} s)")
     name = f"validate_throughput_{args.dtype}" + ("_quick" if args.quick else "")
     out = ROOT / "benchmarks" / "results" / f"{name}.json"
     out.write_text(json.dumps(result, indent=2))

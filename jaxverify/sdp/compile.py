@@ -107,7 +107,10 @@ def _linearise(f: Callable[[jax.Array], jax.Array], m: int,
 
 @functools.lru_cache(maxsize=256)
 def _jitted_linearisation(fn: Callable[..., jax.Array], spec: VariableSpec):
-    """``args -> (F(0), dF/dd, F(probe), F(-probe))`` for ``F = fn(unpack(d), args)``, jitted.
+    """``(args, probe) -> (sym F(0), sym dF/dd, finite, errors, scale)`` for
+    ``F = fn(unpack(d), args)``, jitted: the symmetric parts (:class:`CompiledLMI`), whether
+    both are finite, and the affinity test of :func:`_check_affine` at ``+-probe`` (its errors
+    and scale), so that the dense Jacobian is not walked again on the host.
 
     One ``jacfwd`` per variable: a variable's tangent then flows only through the terms it
     enters (jacfwd in the flat ``d`` would push all ``m`` tangents through every term).
@@ -120,8 +123,15 @@ def _jitted_linearisation(fn: Callable[..., jax.Array], spec: VariableSpec):
             def of_var(seg, var=var):
                 return jnp.asarray(fn({**zero, var.name: var.unpack(seg)}, args))
             jacs.append(jax.jacfwd(of_var)(jnp.zeros(var.size)).reshape(*f0.shape, var.size))
-        return (f0, jnp.concatenate(jacs, axis=-1), jnp.asarray(fn(spec.unpack(probe), args)),
-                jnp.asarray(fn(spec.unpack(-probe), args)))
+        jac = jnp.concatenate(jacs, axis=-1)
+        flat, f0_flat = jac.reshape(-1, spec.size), f0.reshape(-1)
+        errors = jnp.stack([jnp.max(jnp.abs(jnp.asarray(fn(spec.unpack(p), args)).reshape(-1)
+                                            - f0_flat - flat @ p)) for p in (probe, -probe)])
+        scale = 1.0 + jnp.max(jnp.abs(f0)) + jnp.max(jnp.abs(flat) @ jnp.abs(probe))
+        finite = jnp.all(jnp.isfinite(f0)) & jnp.all(jnp.isfinite(jac))
+        if f0.ndim == 2 and f0.shape[0] == f0.shape[1]:  # else compile_problem raises
+            f0, jac = 0.5 * (f0 + f0.T), 0.5 * (jac + jnp.swapaxes(jac, 0, 1))
+        return f0, jac, finite, errors, scale
     return jax.jit(linearisation)
 
 
@@ -133,22 +143,28 @@ def jitted(fn: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
 
 
 def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_linearise` for an LMI with ``args``, through :func:`_jitted_linearisation`."""
-    m = spec.size
-    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
+    """The symmetric parts of F(0) and of the Jacobian of an LMI with ``args``, through
+    :func:`_jitted_linearisation`; raises as :func:`_linearise` does."""
+    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(spec.size)
     try:
         lin = _jitted_linearisation(lmi.fn, spec)
     except TypeError as exc:  # fn not hashable
         raise SettingError(f"expected a hashable fn for LMI {lmi.name!r} with args: {exc}") \
             from None
-    f0, jac, f_pos, f_neg = (np.asarray(a, dtype=np.float64) for a in lin(lmi.args, probe))
+    f0, jac, finite, errors, scale = lin(lmi.args, probe)
     what = f"LMI {lmi.name!r}"
-    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
+    if not bool(finite):
         raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
-    jac2 = jac.reshape(-1, m)
-    for p, got in ((probe, f_pos), (-probe, f_neg)):
-        _check_affine(what, got.reshape(-1), f0.reshape(-1), jac2, p)
-    return f0, jac
+    err, scale = float(np.max(np.asarray(errors))), float(scale)
+    if not err <= AFFINE_RTOL * scale:
+        raise SettingError(_not_affine(what, err, scale))
+    return np.asarray(f0, dtype=np.float64), np.asarray(jac, dtype=np.float64)
+
+
+def _not_affine(what: str, err: float, scale: float) -> str:
+    return (f"{what} is not affine in the decision variables: at a random point it differs "
+            f"from its linearisation at 0 by {err:.3g} (relative {err / scale:.3g}, "
+            f"expected <= {AFFINE_RTOL:g})")
 
 
 def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2: np.ndarray,
@@ -156,10 +172,7 @@ def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2: np.ndarray,
     scale = 1.0 + np.max(np.abs(f0)) + np.max(np.abs(jac2) @ np.abs(p))
     err = float(np.max(np.abs(got - f0 - jac2 @ p)))
     if not err <= AFFINE_RTOL * scale:
-        raise SettingError(
-            f"{what} is not affine in the decision variables: at a random point it differs "
-            f"from its linearisation at 0 by {err:.3g} (relative {err / scale:.3g}, "
-            f"expected <= {AFFINE_RTOL:g})")
+        raise SettingError(_not_affine(what, err, scale))
 
 
 def _out_shape(f: Callable[[jax.Array], jax.Array], m: int) -> tuple[int, ...]:
@@ -193,10 +206,10 @@ def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
                                  f"got shape {shape}")
             if lmi.args is None:
                 f0, jac = _linearise(fn, m, f"LMI {lmi.name!r}")
+                f0, jac = 0.5 * (f0 + f0.T), 0.5 * (jac + jac.transpose(1, 0, 2))
             k = shape[0]
-            jac = 0.5 * (jac + jac.transpose(1, 0, 2))
-            a = sp.csc_matrix(jac.transpose(1, 0, 2).reshape(k * k, m))  # row i + k j: order F
-            compiled.append(CompiledLMI(lmi, 0.5 * (f0 + f0.T), a))
+            # jac is symmetric in its first two axes: row i k + j is row i + k j (order F)
+            compiled.append(CompiledLMI(lmi, f0, sp.csc_matrix(jac.reshape(k * k, m))))
         c, c0 = None, 0.0
         if objective is not None:
             obj = lambda d: jnp.asarray(objective(spec.unpack(d)))  # noqa: E731

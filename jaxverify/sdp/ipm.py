@@ -6,18 +6,23 @@ Problem (the form every certificate compiles to, :mod:`jaxverify.sdp.solve`)::
 
 with its conic dual ``max -sum <F_b0, X_b> - h^T x`` s.t. ``A^T(X) + G^T x = c``, ``X, x >= 0``.
 The method is the infeasible-start path-following method of SDPT3 (Toh, Todd, Tutuncu 1999):
-HKM search direction, Mehrotra predictor-corrector, one Cholesky factorisation of the Schur
-complement ``M_ij = sum_b tr(A_bi X_b A_bj S_b^-1) + (G^T diag(x/s) G)_ij`` per iteration.
+Mehrotra predictor-corrector, one Cholesky factorisation of the Schur complement
+``M_ij = sum_b tr(A_bi U_b A_bj V_b) + (G^T diag(x/s) G)_ij`` per iteration
+(:mod:`jaxverify.sdp.schur`), with the search direction of Nesterov and Todd (default,
+``U = V = W`` the NT scaling point, ``W S W = X``) or of Helmberg-Kojima-Monteiro
+(``direction="hkm"``: ``U = X``, ``V = S^-1``). The NT direction is computed in the scaled
+("v") space, where ``G^T S G = G^-1 X G^-T = diag(lambda)`` (Todd, Toh, Tutuncu 1998): its
+right-hand sides are formed there without the products ``X dS S^-1`` of the HKM direction, whose
+round-off, on certificates with a thin feasible set (dual multipliers ~1e3, slacks ~1e-9),
+left the Newton equation ``A^T(dX) = r_p`` with an error of 1e-4 to 1e-3 and stalled the dual
+side (the sound profile's Theorem 1 at delta_rho 0.1: relative dual residual 2e-3 with HKM,
+2e-5 with NT; trace P1 4.9142 against 4.9101).
 
 Cost. Clarabel (and every solver that works in the primal cone) factorises a dense block of
 size ``k(k+1)/2`` per PSD cone; here the linear algebra is ``k x k`` and ``m x m``. Forming M is
-the bulk. A variable whose coefficient matrix is ``e_p y^T + y e_p^T`` (a *pivot* form) costs
-``O(k)``: the free matrices ``N_1, N_2`` of Theorem 1, most of the variables, are of this form,
-and their part of M is a few ``K x K`` gathers and products (:func:`_single_schur`). The
-other variables of a large block enter through their eigen-decomposition, those of the small
-blocks (region, range) densely, stacked by size. M and its Cholesky factor are one
-jit-compiled XLA computation per problem layout (float64), in which XLA fuses the gathers and
-products; the rest of an iteration (search direction, step length) is NumPy / LAPACK.
+the bulk (:mod:`jaxverify.sdp.schur`); the rest of an iteration (search direction, step length)
+is NumPy / LAPACK on small matrices, run with one BLAS thread (:data:`IPMOptions.blas_threads`,
+:mod:`jaxverify.sdp._blas`).
 
 The iterate ``S`` is kept strictly positive definite; once a full dual step is taken the
 residual ``F_b0 + mat(A_b y) - S_b`` is zero (to round-off) and every later ``y`` is strictly
@@ -25,28 +30,36 @@ feasible, so the returned point passes the a-posteriori check with the margins b
 ``F_b0`` (:mod:`jaxverify.sdp.solve` re-checks it in float64 anyway).
 Infeasibility is detected from the dual ray: ``X, x >= 0`` with ``A^T(X) + G^T x`` small
 against ``-sum <F_b0, X_b> - h^T x > 0`` certifies that no ``y`` satisfies the constraints.
+
+``optimal`` needs the dual side too: ``X, x`` with ``A^T(X) + G^T x = c`` to ``tol_feas`` and
+the duality gap below ``tol_gap``. Where the dual has no interior point, there is no central
+path and the gap cannot close: a direction ``d`` with ``mat(A_b d) >= 0``, ``G d >= 0`` and
+``c^T d = 0`` (a variable that only helps the constraints and is not in the objective, such as
+Theorem 1's Xi_2 under the trace objective without ``xi_ratio``) makes every dual solution
+singular and lets ``y`` drift along ``d``. The method then stops at ``feasible``: ``y``
+strictly feasible and ``c^T y`` no longer moving, the duals approximate.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from jaxverify.errors import SettingError
+from jaxverify.sdp._blas import blas_threads
+from jaxverify.sdp.schur import factor, group_blocks, kernel_terms, schur_complement
+
 RANK_RTOL = 1e-12
 """Relative tolerance (on the Gram matrix, i.e. squared) of the dependent-column test."""
 REFINE_STEPS = 3
-"""Iterative-refinement steps of each Schur-complement solve."""
-EIG_RTOL = 1e-13
-"""Eigenvalues below this (relative) are dropped from a variable's eigen-decomposition."""
-SMALL_BLOCK = 16
-"""Blocks up to this size are stacked by size and handled densely, in batch."""
+"""Iterative-refinement steps of each Schur-complement solve, at most (each must halve the
+residual, else the solve stops refining)."""
+DIRECTIONS = ("nt", "hkm")
+"""Search directions of :func:`solve_lmi` (:class:`IPMOptions`.direction)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +76,8 @@ class IPMOptions:
         tol_stagnation: ... or once ``c^T y`` changed by less than this (relative) three
             times in a row while the complementarity is below ``tol_stagnation_compl``.
         max_iter: iteration limit.
+        direction: ``"nt"`` (Nesterov-Todd, default) or ``"hkm"`` (the module docstring).
+        blas_threads: OpenBLAS threads during the solve (restored after); None leaves them.
     """
 
     tol_gap: float = 1e-6
@@ -73,6 +88,15 @@ class IPMOptions:
     tol_stagnation: float = 1e-7
     tol_stagnation_compl: float = 1e-5
     max_iter: int = 100
+    direction: str = "nt"
+    blas_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        if self.direction not in DIRECTIONS:
+            raise SettingError(f"expected IPM direction in {DIRECTIONS}, got {self.direction!r}")
+        n = self.blas_threads
+        if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 1):
+            raise SettingError(f"expected blas_threads an integer >= 1 or None, got {n!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,41 +123,6 @@ class IPMResult:
     x: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Group:
-    """``g`` PSD blocks of one size ``k``: ``S_t = f0[t] + mat(A y)[t]``, with the layout of
-    their Schur-complement contribution precomputed (pivot terms only for a single block)."""
-
-    f0: np.ndarray  # (g, k, k)
-    A: sp.csr_matrix  # (g*k*k, m); rows t*k*k + i*k + j (symmetric, so either order)
-    dense: np.ndarray  # variable indices used densely
-    A_dense: np.ndarray  # (len(dense), g, k, k)
-    pivots: np.ndarray  # (K,) pivot row of each pivot term (g == 1 only)
-    Y: np.ndarray  # (k, U) the distinct vectors y (N_i's entries in one row share theirs)
-    y_index: np.ndarray  # (K,) which of them each pivot term has
-    piv_vars: np.ndarray  # the variable of each pivot term (one pivot per variable)
-    V: np.ndarray  # (k, R) eigenvectors of the other variables' matrices (g == 1 only)
-    eig_lam: np.ndarray  # (R,) their eigenvalues
-    eig_vars: np.ndarray  # variables in eigen form, increasing
-    eig_seg: np.ndarray  # (R,) which of them each eigen term belongs to
-
-
-def _pivot_forms(A: sp.csc_matrix, k: int):
-    """Which columns of A (``k*k`` rows) are ``mat(A_j) = e_p y^T + y e_p^T``: a mask, and
-    each column's pivot ``p`` (the most frequent row index, the lowest on ties) and ``y``."""
-    coo = A.tocoo()
-    j, r, c = coo.col, coo.row // k, coo.row % k
-    counts = np.zeros((A.shape[1], k))
-    np.add.at(counts, (j, r), 1.0)
-    p = np.argmax(counts, axis=1)
-    off = (r != p[j]) & (c != p[j])  # an entry the pivot does not cover
-    ok = np.bincount(j[off], minlength=A.shape[1]) == 0
-    Y = np.zeros((A.shape[1], k))
-    row = r == p[j]  # the entries (p, q) give y_q (the diagonal one counts twice)
-    Y[j[row], c[row]] = np.where(c[row] == p[j[row]], 0.5, 1.0) * coo.data[row]
-    return ok, p, Y
-
-
 def _independent_columns(mats, c: np.ndarray, dscale: np.ndarray) -> np.ndarray:
     """Indices of a maximal set of linearly independent columns of ``[A_1; ...; c^T]``.
 
@@ -150,125 +139,6 @@ def _independent_columns(mats, c: np.ndarray, dscale: np.ndarray) -> np.ndarray:
     tol = RANK_RTOL * max(1.0, float(np.max(np.diag(gram))))
     _, piv, rank, _ = sla.lapack.dpstrf(gram, tol=tol, lower=1)
     return np.sort(piv[:rank] - 1)
-
-
-def _make_group(f0s, As) -> _Group:
-    """Small blocks (g > 1): every variable dense. One block: pivot forms where they exist,
-    the other variables by their eigen-decomposition ``A_j = sum_t lam_t v_t v_t^T``."""
-    g, k = len(f0s), f0s[0].shape[0]
-    A = sp.vstack([sp.csc_matrix(a) for a in As]).tocsc()
-    A.eliminate_zeros()
-    used = np.diff(A.indptr) > 0
-    none = np.zeros(0, dtype=np.int64)
-    if g > 1:
-        dense, own, eig_cols, piv, ys = np.flatnonzero(used), none, none, none, None
-    else:
-        pivot, p_all, Y_all = _pivot_forms(A, k)
-        own, eig_cols, dense = np.flatnonzero(pivot & used), np.flatnonzero(used & ~pivot), none
-        piv, ys = p_all[own], Y_all[own]
-    vs, lams, lam_own = [], [], []
-    for j in eig_cols:
-        lo, hi = A.indptr[j], A.indptr[j + 1]
-        idx, vals = A.indices[lo:hi], A.data[lo:hi]
-        sup = np.unique(idx // k)
-        sub = np.zeros((k, k))
-        sub[idx // k, idx % k] = vals
-        sub = sub[np.ix_(sup, sup)]
-        lam, vec = np.linalg.eigh(0.5 * (sub + sub.T))
-        big = np.abs(lam) > EIG_RTOL * np.max(np.abs(lam))
-        for t in np.flatnonzero(big):
-            v = np.zeros(k)
-            v[sup] = vec[:, t]
-            vs.append(v), lams.append(lam[t]), lam_own.append(j)
-    A_dense = A[:, dense].toarray().T.reshape(len(dense), g, k, k)
-    K, R = own.size, len(vs)
-    eig_vars, eig_seg = np.unique(np.asarray(lam_own, dtype=np.int64), return_inverse=True)
-    Y, y_index = (np.unique(ys, axis=0, return_inverse=True) if K
-                  else (np.zeros((0, k)), np.zeros(0, dtype=np.int64)))
-    V = np.array(vs).T if R else np.zeros((k, 0))
-    return _Group(np.stack(f0s), sp.csr_matrix(A), dense, A_dense,
-                  piv, Y.T, y_index.reshape(-1), own, V,
-                  np.asarray(lams), eig_vars, eig_seg.reshape(-1))
-
-
-def _groups(blocks) -> tuple[list[_Group], list[list[int]]]:
-    """Blocks larger than SMALL_BLOCK one by one (pivot forms); smaller ones stacked by size.
-    Also returns, per group, the indices of its blocks in ``blocks``."""
-    by_size: dict[int, list] = {}
-    out, index = [], []
-    for b, (f0, A) in enumerate(blocks):
-        if f0.shape[0] > SMALL_BLOCK:
-            out.append(_make_group([f0], [A]))
-            index.append([b])
-        else:
-            by_size.setdefault(f0.shape[0], []).append((b, f0, A))
-    for items in by_size.values():
-        out.append(_make_group([f for _, f, _ in items], [a for _, _, a in items]))
-        index.append([b for b, _, _ in items])
-    return out, index
-
-
-def _eig_sum(T: jax.Array, seg: jax.Array, n: int) -> jax.Array:
-    """Sums the columns of T over eigen terms of the same variable (terms -> variables)."""
-    return T if n == T.shape[1] else jax.ops.segment_sum(T.T, seg, n).T
-
-
-def _single_schur(t: dict, X: jax.Array, Z: jax.Array, M: jax.Array) -> jax.Array:
-    """M plus (up to symmetrisation: the caller takes ``(M + M^T) / 2``) the part of one large
-    block, from its pivot terms ``e_p y^T + y e_p^T`` (at most one per variable) and eigen
-    terms ``lam v v^T``, using ``tr(a b^T X c d^T Z) = (b^T X c)(d^T Z a)``."""
-    P, j, Y, V, lam = t["pivots"], t["y_index"], t["Y"], t["V"], t["eig_lam"]
-    pv, ev, es = t["piv_vars"], t["eig_vars"], t["eig_seg"]
-    XV, ZV = X @ V, Z @ V
-    if ev.size:
-        E = (V.T @ XV) * (V.T @ ZV) * lam[:, None] * lam[None, :]  # (v_t^T X v_u)(v_u^T Z v_t)
-        M = M.at[ev[:, None], ev[None, :]].add(_eig_sum(_eig_sum(E, es, ev.size).T, es, ev.size))
-    if not P.size:
-        return M
-    XY, ZY = X @ Y, Z @ Y  # (k, U): Y[:, j] is the y of each pivot term
-    # The four terms are W^T + YXY Z_PP + X_PP YZY^T + W with W = XYp * ZYp^T; the caller
-    # symmetrises M, so W^T + W may be written 2 W. XLA fuses the gathers and products.
-    T = (2.0 * XY[P][:, j] * ZY[P][:, j].T + (Y.T @ XY)[j][:, j] * Z[P][:, P]
-         + X[P][:, P] * (Y.T @ ZY)[j][:, j].T)
-    M = M.at[pv[:, None], pv[None, :]].add(T)
-    if ev.size:
-        C = ((Y.T @ XV)[j] * ZV[P] + XV[P] * (Y.T @ ZV)[j]) * lam[None, :]  # pivot x eigen
-        M = M.at[pv[:, None], ev[None, :]].add(2.0 * _eig_sum(C, es, ev.size))
-    return M
-
-
-@functools.partial(jax.jit, static_argnames=("m",))
-def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
-    M = jnp.zeros((m, m), dtype=G.dtype)
-    for t, X, Z in zip(terms, Xs, Zs):
-        D, A = t["dense"], t["A_dense"]
-        if D.size:
-            XAZ = X[None] @ A @ Z[None]  # (|D|, g, k, k)
-            M = M.at[D[:, None], D[None, :]].add(A.reshape(D.size, -1)
-                                                 @ XAZ.reshape(D.size, -1).T)
-        if t["pivots"].size or t["V"].shape[1]:
-            M = _single_schur(t, X[0], Z[0], M)
-    M = M + G.T @ (lp_w[:, None] * G)
-    M = 0.5 * (M + M.T)
-    return M, jnp.linalg.cholesky(M)
-
-
-def _schur(terms, Xs, Zs, G: np.ndarray, lp_w: np.ndarray, m: int):
-    """The Schur complement M (m x m) of the HKM direction and its Cholesky factor;
-    ``terms`` from :func:`_terms`, G dense ``(n_lp, m)``. One jit-compiled XLA computation per
-    problem layout, in float64."""
-    with jax.enable_x64(True):
-        M, L = _schur_jit(terms, Xs, Zs, G, lp_w, m)
-        return np.array(M), np.array(L)
-
-
-def _terms(gr: _Group) -> dict:
-    """The arrays of a group that :func:`_schur` uses, as JAX arrays."""
-    with jax.enable_x64(True):
-        return {k: jnp.asarray(v) for k, v in dict(
-            dense=gr.dense, A_dense=gr.A_dense, pivots=gr.pivots, y_index=gr.y_index, Y=gr.Y,
-            piv_vars=gr.piv_vars, V=gr.V, eig_lam=gr.eig_lam, eig_vars=gr.eig_vars,
-            eig_seg=gr.eig_seg).items()}
 
 
 def _max_step(X: np.ndarray, dX: np.ndarray) -> float:
@@ -299,27 +169,89 @@ def _max_step_lp(x: np.ndarray, dx: np.ndarray) -> float:
     return float(np.min(-x[neg] / dx[neg])) if np.any(neg) else np.inf
 
 
-def _factor(M: np.ndarray, L: np.ndarray):
-    """``cho_factor``-style ``(L, lower)``: L if it is finite (the Cholesky factorisation
-    succeeded), else the factor of ``M`` with the smallest diagonal regularisation that works."""
-    if np.all(np.isfinite(L)):
-        return L, True
-    scale = max(float(np.max(np.abs(np.diag(M)))), 1e-300)
-    for reg in (1e-14, 1e-12, 1e-10, 1e-8):
-        try:
-            return sla.cho_factor(M + reg * scale * np.eye(M.shape[0]), lower=True,
-                                  check_finite=False)
-        except np.linalg.LinAlgError:
-            continue
-    raise np.linalg.LinAlgError("the Schur complement is not positive definite")
-
-
 def _inner(As, Bs) -> float:
     return sum(float(np.sum(a * b)) for a, b in zip(As, Bs))
 
 
 def _sym(W: np.ndarray) -> np.ndarray:
     return 0.5 * (W + W.swapaxes(-1, -2))
+
+
+def _t(W: np.ndarray) -> np.ndarray:
+    return W.swapaxes(-1, -2)
+
+
+class _HKM:
+    """The HKM direction at ``(X, S)``, per group of stacked blocks: ``dX = R - sym(X dS Z)``,
+    ``Z = S^-1``; the corrector and the step lengths work on ``(dX, dS)``."""
+
+    def __init__(self, Xs, Ss):
+        self.Xs, self.Ss = Xs, Ss
+        self.Zs = [np.linalg.inv(S) for S in Ss]
+        self.schur_args = (Xs, self.Zs)  # (U, V) of the Schur complement
+
+    def target(self, sigma: float, mu: float, corr):
+        Rs = [sigma * mu * Z - X for X, Z in zip(self.Xs, self.Zs)]
+        if corr is not None:
+            Rs = [R - _sym(dX @ dS @ Z) for R, dX, dS, Z in zip(Rs, corr[0], corr[1], self.Zs)]
+        return Rs
+
+    def rhs(self, Rs, rds):
+        """The matrices whose ``A^T`` is the block part of the Schur right-hand side."""
+        return [R - _sym(X @ r @ Z) for R, X, r, Z in zip(Rs, self.Xs, rds, self.Zs)]
+
+    def dual_step(self, Rs, dSs):
+        dXs = [R - _sym(X @ dS @ Z) for X, Z, R, dS in zip(self.Xs, self.Zs, Rs, dSs)]
+        return dXs, (dXs, dSs)
+
+    def max_steps(self, pair) -> tuple[float, float]:
+        return (min(_max_step(X, dX) for X, dX in zip(self.Xs, pair[0])),
+                min(_max_step(S, dS) for S, dS in zip(self.Ss, pair[1])))
+
+
+class _NT:
+    """The Nesterov-Todd direction at ``(X, S)`` in the scaled space: ``G`` with
+    ``G^T S G = G^-1 X G^-T = diag(lam)`` (Cholesky factors and one SVD per block),
+    ``W = G G^T``; the corrector and the step lengths work on the scaled ``(dX~, dS~)``."""
+
+    def __init__(self, Xs, Ss):
+        self.G, self.lam = [], []
+        for X, S in zip(Xs, Ss):
+            Lx, Ls = np.linalg.cholesky(X), np.linalg.cholesky(S)
+            _, d, Vt = np.linalg.svd(_t(Ls) @ Lx)
+            self.G.append(Lx @ _t(Vt) / np.sqrt(d)[:, None, :])
+            self.lam.append(d)
+        self.W = [g @ _t(g) for g in self.G]
+        self.schur_args = (self.W, None)  # the Schur complement's U = V = W
+
+    def target(self, sigma: float, mu: float, corr):
+        """``R~`` with ``dX~ + dS~ = R~``: the linearised ``lam o (dX~ + dS~) = sigma mu I -
+        lam^2 - corr`` (``o`` the symmetrised product), solved entrywise (lam diagonal)."""
+        out = []
+        for t, lam in enumerate(self.lam):
+            num = np.zeros(lam.shape + lam.shape[-1:])
+            if corr is not None:
+                num -= _sym(corr[0][t] @ corr[1][t])
+            diag = np.arange(lam.shape[-1])
+            num[:, diag, diag] += sigma * mu - lam ** 2
+            out.append(2.0 * num / (lam[:, :, None] + lam[:, None, :]))
+        return out
+
+    def rhs(self, Rs, rds):
+        return [_sym(g @ R @ _t(g) - W @ r @ W) for g, R, W, r in zip(self.G, Rs, self.W, rds)]
+
+    def dual_step(self, Rs, dSs):
+        dSt = [_sym(_t(g) @ dS @ g) for g, dS in zip(self.G, dSs)]
+        dXt = [R - d for R, d in zip(Rs, dSt)]
+        return [_sym(g @ d @ _t(g)) for g, d in zip(self.G, dXt)], (dXt, dSt)
+
+    def max_steps(self, pair) -> tuple[float, float]:
+        def step(lam, d):  # largest a with diag(lam) + a d >= 0
+            r = 1.0 / np.sqrt(lam)
+            e = float(np.min(np.linalg.eigvalsh(_sym(r[:, :, None] * d * r[:, None, :]))))
+            return np.inf if e >= 0 else -1.0 / e
+        return (min(step(lam, d) for lam, d in zip(self.lam, pair[0])),
+                min(step(lam, d) for lam, d in zip(self.lam, pair[1])))
 
 
 def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray | None,
@@ -331,7 +263,13 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
         blocks_data: sequence of ``(f0, A)``: ``f0`` ``(k, k)`` symmetric, ``A`` sparse
             ``(k*k, m)`` with symmetric columns (``mat(A[:, i])`` symmetric).
         G, h: linear constraints ``h + G y >= 0`` (None for none).
+        options: tolerances, limits, the search direction, BLAS threads.
     """
+    with blas_threads(options.blas_threads):
+        return _solve(c, blocks_data, G, h, options)
+
+
+def _solve(c, blocks_data, G, h, options: IPMOptions) -> IPMResult:
     t0 = time.perf_counter()
     c = np.asarray(c, dtype=np.float64)
     # Scale: each block by its largest coefficient, each variable by its column norm.
@@ -354,18 +292,19 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
     dscale = 1.0 / np.sqrt(np.where(col > 0, col, 1.0))
     keep = _independent_columns([A for _, A in raw] + ([G] if G is not None else []), c, dscale)
     Dm = sp.diags(dscale).tocsc()[:, keep]
-    groups, group_index = _groups([(f0, A @ Dm) for f0, A in raw])
+    groups, group_index = group_blocks([(f0, A @ Dm) for f0, A in raw])
     G = None if G is None else sp.csr_matrix(G @ Dm)
     cs = (c * dscale)[keep]
     m = keep.size
     c_scale = max(1.0, float(np.max(np.abs(cs)))) if m else 1.0
     cs = cs / c_scale
     n_lp = 0 if G is None else G.shape[0]
-    terms = [_terms(gr) for gr in groups]
+    terms = [kernel_terms(gr) for gr in groups]
     G_dense = np.zeros((0, m)) if G is None else G.toarray()
     nu = sum(gr.f0.shape[0] * gr.f0.shape[1] for gr in groups) + n_lp
     norm_c = 1.0 + np.linalg.norm(cs)
     norm_f = 1.0 + np.sqrt(sum(np.sum(gr.f0 ** 2) for gr in groups) + np.sum(h ** 2))
+    scaling = _NT if options.direction == "nt" else _HKM
 
     def Fop(gr, y):
         return (gr.A @ y).reshape(gr.f0.shape)
@@ -412,37 +351,39 @@ def solve_lmi(c: np.ndarray, blocks_data, G: sp.spmatrix | None, h: np.ndarray |
             status = "infeasible"
             break
         try:
-            Zs = [np.linalg.inv(S) for S in Ss]
+            scal = scaling(Xs, Ss)
             lp_w = x / s if n_lp else np.zeros(0)
-            M, L = _schur(terms, Xs, Zs, G_dense, lp_w, m)
-            factor = _factor(M, L)
+            M, L = schur_complement(terms, *scal.schur_args, G_dense, lp_w, m)
+            chol = factor(M, L)
 
             def direction(sigma, corr):
-                Rts = [sigma * mu * Z - X for X, Z in zip(Xs, Zs)]
-                if corr is not None:
-                    Rts = [Rt - _sym(dX @ dS @ Z) for Rt, dX, dS, Z in zip(Rts, corr[0], corr[1], Zs)]
+                Rs = scal.target(sigma, mu, corr)
                 rt_lp = (sigma * mu - x * s - (0.0 if corr is None else corr[2] * corr[3])) / s \
                     if n_lp else np.zeros(0)
-                rhs = Fadj([Rt - _sym(X @ r @ Z) for Rt, X, r, Z in zip(Rts, Xs, rds, Zs)],
-                           rt_lp - lp_w * rdl if n_lp else np.zeros(0)) - rp
-                dy = sla.cho_solve(factor, rhs, check_finite=False)
+                rhs = Fadj(scal.rhs(Rs, rds), rt_lp - lp_w * rdl if n_lp else np.zeros(0)) - rp
+                dy = sla.cho_solve(chol, rhs, check_finite=False)
+                res = rhs - M @ dy
                 for _ in range(REFINE_STEPS):  # iterative refinement against a regularised factor
-                    dy += sla.cho_solve(factor, rhs - M @ dy, check_finite=False)
+                    step_y = sla.cho_solve(chol, res, check_finite=False)
+                    new_res = rhs - M @ (dy + step_y)
+                    if not np.linalg.norm(new_res) < 0.5 * np.linalg.norm(res):
+                        break  # at the round-off floor: more steps only cost time
+                    dy, res = dy + step_y, new_res
                 dSs = [Fop(gr, dy) + r for gr, r in zip(groups, rds)]
-                dXs = [Rt - _sym(X @ dS @ Z) for X, Z, Rt, dS in zip(Xs, Zs, Rts, dSs)]
+                dXs, pair = scal.dual_step(Rs, dSs)
                 ds = G @ dy + rdl if n_lp else np.zeros(0)
                 dx = rt_lp - lp_w * ds if n_lp else np.zeros(0)
-                ap = min([_max_step(X, dX) for X, dX in zip(Xs, dXs)] + [_max_step_lp(x, dx)])
-                ad = min([_max_step(S, dS) for S, dS in zip(Ss, dSs)] + [_max_step_lp(s, ds)])
-                return dy, dXs, dSs, dx, ds, ap, ad
+                ap, ad = scal.max_steps(pair)
+                ap, ad = min(ap, _max_step_lp(x, dx)), min(ad, _max_step_lp(s, ds))
+                return dy, dXs, dSs, dx, ds, ap, ad, pair
 
-            dy, dXs, dSs, dx, ds, ap, ad = direction(0.0, None)
+            dy, dXs, dSs, dx, ds, ap, ad, pair = direction(0.0, None)
             ap1, ad1 = min(1.0, ap), min(1.0, ad)
             mu_aff = (sum(float(np.sum((X + ap1 * dX) * (S + ad1 * dS)))
                           for X, dX, S, dS in zip(Xs, dXs, Ss, dSs))
                       + float((x + ap1 * dx) @ (s + ad1 * ds))) / nu
             sigma = min(1.0, max(0.0, mu_aff / mu)) ** 3
-            dy, dXs, dSs, dx, ds, ap, ad = direction(sigma, (dXs, dSs, dx, ds))
+            dy, dXs, dSs, dx, ds, ap, ad, _ = direction(sigma, (*pair, dx, ds))
             step = 0.9 + 0.09 * min(1.0, ap, ad)
             ap, ad = min(1.0, step * ap), min(1.0, step * ad)
             ap, Xn = _pd_step(Xs, dXs, ap)

@@ -96,6 +96,35 @@ def test_compilation_cache_goes_where_the_environment_says(monkeypatch, tmp_path
     assert jax.config.jax_compilation_cache_dir == str(tmp_path)
 
 
+def test_compilation_cache_defaults_to_the_home_directory(monkeypatch, tmp_path):
+    import jax
+
+    from jaxverify import cli
+
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.delenv(cli.CACHE_ENV, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    try:
+        cli._enable_compilation_cache()
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / ".cache" / "jaxverify" / "xla")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_importing_the_library_or_the_cli_leaves_the_compilation_cache_alone(tmp_path):
+    """Only ``main()`` turns the cache on: a library user's process keeps JAX's settings."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import jax, jaxverify, jaxverify.cli, jaxverify.cli.certify; "
+            "print(jax.config.jax_compilation_cache_dir)")
+    env = {**os.environ, "JAXVERIFY_CACHE_DIR": str(tmp_path / "xla")}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "None" and not (tmp_path / "xla").exists()
+
+
 def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_dir, capsys):
     import numpy as np
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from jaxverify.sdp import ipm
+from jaxverify.sdp import ipm, schur
 from jaxverify.certificates import Status
 from jaxverify.sdp import (
     LMI,
@@ -86,22 +86,22 @@ def test_schur_complement_equals_its_definition():
     rng = np.random.default_rng(1)
     B1, B2 = rng.standard_normal((2, k, k))
     X, Z = B1 @ B1.T / k + np.eye(k), B2 @ B2.T / k + np.eye(k)
-    group = ipm._make_group([np.eye(k)], [A])
+    group = schur.make_group([np.eye(k)], [A])
     assert group.pivots.size >= 4 and group.V.shape[1] >= 1  # both fast paths are exercised
     m = len(cols)
     no_lp = (np.zeros((0, m)), np.zeros(0))
-    M, L = ipm._schur([ipm._terms(group)], [X[None]], [Z[None]], *no_lp, m)
+    M, L = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]], *no_lp, m)
     ref = np.array([[np.trace(ai @ X @ aj @ Z) for aj in cols] for ai in cols])
     np.testing.assert_allclose(M, _sym(ref), atol=1e-12 * np.max(np.abs(ref)))
     assert not np.isfinite(L).all()  # the zero column makes M singular: JAX gives NaN ...
-    Lr, _ = ipm._factor(M, L)  # ... and _factor regularises the diagonal
+    Lr, _ = schur.factor(M, L)  # ... and factor regularises the diagonal
     Lr = np.tril(Lr)  # (cho_factor leaves the other triangle unset)
     np.testing.assert_allclose(Lr @ Lr.T, M, atol=1e-10 * np.max(np.abs(ref)))
-    stacked = ipm._make_group([np.eye(k), 2 * np.eye(k)], [A, 3.0 * A])  # small blocks, batched
-    M2, _ = ipm._schur([ipm._terms(stacked)], [np.stack([X, X])], [np.stack([Z, Z])], *no_lp, m)
+    stacked = schur.make_group([np.eye(k), 2 * np.eye(k)], [A, 3.0 * A])  # small blocks, batched
+    M2, _ = schur.schur_complement([schur.kernel_terms(stacked)], [np.stack([X, X])], [np.stack([Z, Z])], *no_lp, m)
     np.testing.assert_allclose(M2, 10.0 * _sym(ref), atol=1e-11 * np.max(np.abs(ref)))
     G, w = np.random.default_rng(2).standard_normal((3, m)), np.array([1.0, 2.0, 0.5])
-    M3, L3 = ipm._schur([ipm._terms(group)], [X[None]], [Z[None]], G, w, m)
+    M3, L3 = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]], G, w, m)
     np.testing.assert_allclose(M3 - M, G.T @ np.diag(w) @ G, atol=1e-12 * np.max(np.abs(ref)))
     np.testing.assert_allclose(L3 @ L3.T, M3, atol=1e-12 * np.max(np.abs(ref)))
 
@@ -137,3 +137,58 @@ def test_ipm_options_reach_the_solver_and_unknown_ones_are_named():
     assert capped.solver["iterations"] <= 2
     with pytest.raises(Exception, match="tol_nonsense"):
         solve(spec, lmis, None, SolverOptions(solver_kwargs={"tol_nonsense": 1.0}))
+
+
+@pytest.mark.parametrize("direction", ["nt", "hkm"])
+@pytest.mark.parametrize("seed", [0, 3])
+def test_both_directions_match_clarabel(seed, direction):
+    c, blocks, G, h = _random_problem(seed)
+    res = ipm.solve_lmi(c, blocks, G, h, ipm.IPMOptions(direction=direction))
+    assert res.status == "optimal"
+    assert res.primal_objective == pytest.approx(_clarabel(c, blocks, G, h), rel=1e-5)
+    # the duals: A^T(X) + G^T x = c, in the unscaled problem's units
+    lhs = sum(A.T @ X.reshape(-1) for (_, A), X in zip(blocks, res.X)) + G.T @ res.x
+    np.testing.assert_allclose(lhs, c, atol=1e-6 * (1 + np.max(np.abs(c))))
+
+
+def test_schur_complement_with_one_matrix_is_the_symmetric_case():
+    k = 12
+    A, cols = _mixed_block(k)
+    B = np.random.default_rng(3).standard_normal((k, k))
+    W = B @ B.T / k + np.eye(k)
+    terms = [schur.kernel_terms(schur.make_group([np.eye(k)], [A]))]
+    no_lp = (np.zeros((0, len(cols))), np.zeros(0))
+    both, _ = schur.schur_complement(terms, [W[None]], [W[None]], *no_lp, len(cols))
+    one, _ = schur.schur_complement(terms, [W[None]], None, *no_lp, len(cols))
+    np.testing.assert_allclose(one, both, atol=1e-12 * np.max(np.abs(both)))
+
+
+@pytest.mark.parametrize("bad", [{"direction": "xy"}, {"blas_threads": 0},
+                                 {"blas_threads": 1.5}, {"blas_threads": True}])
+def test_ipm_options_are_checked(bad):
+    from jaxverify.errors import SettingError
+
+    with pytest.raises(SettingError, match=next(iter(bad))):
+        ipm.IPMOptions(**bad)
+
+
+def test_blas_threads_are_set_for_the_solve_and_restored(monkeypatch):
+    from jaxverify.sdp import _blas
+
+    before = _blas.current_blas_threads()
+    if not before:
+        pytest.skip("no OpenBLAS loaded (another BLAS: blas_threads changes nothing)")
+    seen = []
+    solve_inner = ipm._solve
+
+    def spy(*args, **kwargs):
+        seen.append(_blas.current_blas_threads())
+        return solve_inner(*args, **kwargs)
+
+    monkeypatch.setattr(ipm, "_solve", spy)
+    c, blocks, G, h = _random_problem(0)
+    ipm.solve_lmi(c, blocks, G, h)
+    assert seen == [{name: 1 for name in before}]
+    assert _blas.current_blas_threads() == before
+    ipm.solve_lmi(c, blocks, G, h, ipm.IPMOptions(blas_threads=None))
+    assert seen[-1] == before

@@ -170,6 +170,10 @@ def test_non_affine_lmi_is_rejected_naming_the_constraint(fn, fragment):
         compile_problem(spec, [LMI("good", lambda v: v["P"], True), LMI("bad", fn, True)])
 
 
+def _rectangular(v, args):
+    return v["P"][:1] * args
+
+
 def test_non_affine_objective_and_bad_shapes_are_rejected():
     spec = VariableSpec.of(symmetric("P", 2))
     ok = [LMI("ok", lambda v: v["P"], True, ">=0")]
@@ -179,6 +183,8 @@ def test_non_affine_objective_and_bad_shapes_are_rejected():
         compile_problem(spec, ok, lambda v: v["P"])
     with pytest.raises(ShapeError, match="square matrix"):
         compile_problem(spec, [LMI("rect", lambda v: v["P"][:1], True)])
+    with pytest.raises(ShapeError, match="square matrix"):  # the jitted path (args) too
+        compile_problem(spec, [LMI("rect", _rectangular, True, args=2.0)])
     with pytest.raises(SettingError, match="unique LMI names"):
         compile_problem(spec, ok + ok)
 

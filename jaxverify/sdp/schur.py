@@ -1,0 +1,213 @@
+"""The Schur complement of the interior-point method (:mod:`jaxverify.sdp.ipm`) and its factor.
+
+For PSD blocks ``S_b = F_b0 + mat(A_b y)`` and a pair of symmetric positive definite matrices
+``(X_b, Z_b)`` per block (HKM: the dual iterate and ``S_b^-1``; Nesterov-Todd: the scaling
+point ``W_b`` twice), ``M_ij = sum_b tr(A_bi X_b A_bj Z_b) + (G^T diag(w) G)_ij``.
+
+Forming M is the bulk of an iteration. A variable whose coefficient matrix is
+``e_p y^T + y e_p^T`` (a *pivot* form) costs ``O(k)``: the free matrices ``N_1, N_2`` of
+Theorem 1, most of the variables, are of this form, and their part of M is a few ``K x K``
+gathers and products (:func:`_single_block`). The other variables of a large block enter
+through their eigen-decomposition, those of the small blocks (region, range) densely, stacked
+by size. M and its Cholesky factor are one jit-compiled XLA computation per problem layout
+(float64), in which XLA fuses the gathers and products.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+
+EIG_RTOL = 1e-13
+"""Eigenvalues below this (relative) are dropped from a variable's eigen-decomposition."""
+SMALL_BLOCK = 16
+"""Blocks up to this size are stacked by size and handled densely, in batch."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Group:
+    """``g`` PSD blocks of one size ``k``: ``S_t = f0[t] + mat(A y)[t]``, with the layout of
+    their Schur-complement contribution precomputed (pivot terms only for a single block)."""
+
+    f0: np.ndarray  # (g, k, k)
+    A: sp.csr_matrix  # (g*k*k, m); rows t*k*k + i*k + j (symmetric, so either order)
+    dense: np.ndarray  # variable indices used densely
+    A_dense: np.ndarray  # (len(dense), g, k, k)
+    pivots: np.ndarray  # (K,) pivot row of each pivot term (g == 1 only)
+    Y: np.ndarray  # (k, U) the distinct vectors y (N_i's entries in one row share theirs)
+    y_index: np.ndarray  # (K,) which of them each pivot term has
+    piv_vars: np.ndarray  # the variable of each pivot term (one pivot per variable)
+    V: np.ndarray  # (k, R) eigenvectors of the other variables' matrices (g == 1 only)
+    eig_lam: np.ndarray  # (R,) their eigenvalues
+    eig_vars: np.ndarray  # variables in eigen form, increasing
+    eig_seg: np.ndarray  # (R,) which of them each eigen term belongs to
+
+
+def pivot_forms(A: sp.csc_matrix, k: int):
+    """Which columns of A (``k*k`` rows) are ``mat(A_j) = e_p y^T + y e_p^T``: a mask, and
+    each column's pivot ``p`` (the most frequent row index, the lowest on ties) and ``y``."""
+    coo = A.tocoo()
+    j, r, c = coo.col, coo.row // k, coo.row % k
+    counts = np.zeros((A.shape[1], k))
+    np.add.at(counts, (j, r), 1.0)
+    p = np.argmax(counts, axis=1)
+    off = (r != p[j]) & (c != p[j])  # an entry the pivot does not cover
+    ok = np.bincount(j[off], minlength=A.shape[1]) == 0
+    Y = np.zeros((A.shape[1], k))
+    row = r == p[j]  # the entries (p, q) give y_q (the diagonal one counts twice)
+    Y[j[row], c[row]] = np.where(c[row] == p[j[row]], 0.5, 1.0) * coo.data[row]
+    return ok, p, Y
+
+
+def make_group(f0s, As) -> Group:
+    """Small blocks (g > 1): every variable dense. One block: pivot forms where they exist,
+    the other variables by their eigen-decomposition ``A_j = sum_t lam_t v_t v_t^T``."""
+    g, k = len(f0s), f0s[0].shape[0]
+    A = sp.vstack([sp.csc_matrix(a) for a in As]).tocsc()
+    A.eliminate_zeros()
+    used = np.diff(A.indptr) > 0
+    none = np.zeros(0, dtype=np.int64)
+    if g > 1:
+        dense, own, eig_cols, piv, ys = np.flatnonzero(used), none, none, none, None
+    else:
+        pivot, p_all, Y_all = pivot_forms(A, k)
+        own, eig_cols, dense = np.flatnonzero(pivot & used), np.flatnonzero(used & ~pivot), none
+        piv, ys = p_all[own], Y_all[own]
+    vs, lams, lam_own = [], [], []
+    for j in eig_cols:
+        lo, hi = A.indptr[j], A.indptr[j + 1]
+        idx, vals = A.indices[lo:hi], A.data[lo:hi]
+        sup = np.unique(idx // k)
+        sub = np.zeros((k, k))
+        sub[idx // k, idx % k] = vals
+        sub = sub[np.ix_(sup, sup)]
+        lam, vec = np.linalg.eigh(0.5 * (sub + sub.T))
+        big = np.abs(lam) > EIG_RTOL * np.max(np.abs(lam))
+        for t in np.flatnonzero(big):
+            v = np.zeros(k)
+            v[sup] = vec[:, t]
+            vs.append(v), lams.append(lam[t]), lam_own.append(j)
+    A_dense = A[:, dense].toarray().T.reshape(len(dense), g, k, k)
+    K, R = own.size, len(vs)
+    eig_vars, eig_seg = np.unique(np.asarray(lam_own, dtype=np.int64), return_inverse=True)
+    Y, y_index = (np.unique(ys, axis=0, return_inverse=True) if K
+                  else (np.zeros((0, k)), np.zeros(0, dtype=np.int64)))
+    V = np.array(vs).T if R else np.zeros((k, 0))
+    return Group(np.stack(f0s), sp.csr_matrix(A), dense, A_dense, piv, Y.T, y_index.reshape(-1),
+                 own, V, np.asarray(lams), eig_vars, eig_seg.reshape(-1))
+
+
+def group_blocks(blocks) -> tuple[list[Group], list[list[int]]]:
+    """The :class:`Group` s of ``blocks`` (``(f0, A)`` pairs): blocks larger than SMALL_BLOCK
+    one by one (pivot forms), smaller ones stacked by size. Also returns, per group, the indices
+    of its blocks in ``blocks``."""
+    by_size: dict[int, list] = {}
+    out, index = [], []
+    for b, (f0, A) in enumerate(blocks):
+        if f0.shape[0] > SMALL_BLOCK:
+            out.append(make_group([f0], [A]))
+            index.append([b])
+        else:
+            by_size.setdefault(f0.shape[0], []).append((b, f0, A))
+    for items in by_size.values():
+        out.append(make_group([f for _, f, _ in items], [a for _, _, a in items]))
+        index.append([b for b, _, _ in items])
+    return out, index
+
+
+def _eig_sum(T: jax.Array, seg: jax.Array, n: int) -> jax.Array:
+    """Sums the columns of T over eigen terms of the same variable (terms -> variables)."""
+    return T if n == T.shape[1] else jax.ops.segment_sum(T.T, seg, n).T
+
+
+def _single_block(t: dict, X: jax.Array, Z: jax.Array | None, M: jax.Array) -> jax.Array:
+    """M plus (up to symmetrisation: the caller takes ``(M + M^T) / 2``) the part of one large
+    block, from its pivot terms ``e_p y^T + y e_p^T`` (at most one per variable) and eigen
+    terms ``lam v v^T``, using ``tr(a b^T X c d^T Z) = (b^T X c)(d^T Z a)``; ``Z`` None means
+    ``Z = X`` (the Nesterov-Todd direction: half the products)."""
+    P, j, Y, V, lam = t["pivots"], t["y_index"], t["Y"], t["V"], t["eig_lam"]
+    pv, ev, es = t["piv_vars"], t["eig_vars"], t["eig_seg"]
+    XV = X @ V
+    ZV = XV if Z is None else Z @ V
+    if ev.size:
+        E = (V.T @ XV) * (V.T @ ZV) * lam[:, None] * lam[None, :]  # (v_t^T X v_u)(v_u^T Z v_t)
+        M = M.at[ev[:, None], ev[None, :]].add(_eig_sum(_eig_sum(E, es, ev.size).T, es, ev.size))
+    if not P.size:
+        return M
+    XY = X @ Y  # (k, U): Y[:, j] is the y of each pivot term
+    # The four terms are W^T + YXY Z_PP + X_PP YZY^T + W with W = XYp * ZYp^T; the caller
+    # symmetrises M, so W^T + W may be written 2 W. XLA fuses the gathers and products.
+    if Z is None:  # YXY Z_PP + X_PP YZY^T = 2 YXY X_PP, up to the symmetrisation
+        XYp = XY[P][:, j]
+        T = 2.0 * (XYp * XYp.T + (Y.T @ XY)[j][:, j] * X[P][:, P])
+    else:
+        ZY = Z @ Y
+        T = (2.0 * XY[P][:, j] * ZY[P][:, j].T + (Y.T @ XY)[j][:, j] * Z[P][:, P]
+             + X[P][:, P] * (Y.T @ ZY)[j][:, j].T)
+    M = M.at[pv[:, None], pv[None, :]].add(T)
+    if ev.size:
+        if Z is None:
+            C = 2.0 * (Y.T @ XV)[j] * XV[P] * lam[None, :]
+        else:
+            C = ((Y.T @ XV)[j] * ZV[P] + XV[P] * (Y.T @ ZV)[j]) * lam[None, :]  # pivot x eigen
+        M = M.at[pv[:, None], ev[None, :]].add(2.0 * _eig_sum(C, es, ev.size))
+    return M
+
+
+@functools.partial(jax.jit, static_argnames=("m",))
+def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
+    M = jnp.zeros((m, m), dtype=G.dtype)
+    for t, X, Z in zip(terms, Xs, Xs if Zs is None else Zs):
+        D, A = t["dense"], t["A_dense"]
+        if D.size:
+            XAZ = X[None] @ A @ Z[None]  # (|D|, g, k, k)
+            M = M.at[D[:, None], D[None, :]].add(A.reshape(D.size, -1)
+                                                 @ XAZ.reshape(D.size, -1).T)
+        if t["pivots"].size or t["V"].shape[1]:
+            M = _single_block(t, X[0], None if Zs is None else Z[0], M)
+    M = M + G.T @ (lp_w[:, None] * G)
+    M = 0.5 * (M + M.T)
+    return M, jnp.linalg.cholesky(M)
+
+
+def schur_complement(terms, Xs, Zs, G: np.ndarray, lp_w: np.ndarray, m: int):
+    """The Schur complement M (m x m) of the module docstring and its Cholesky factor (NaN
+    where the factorisation fails); ``terms`` from :func:`kernel_terms`, ``Xs``, ``Zs`` one
+    stacked ``(g, k, k)`` array per group (``Zs`` None: ``Zs = Xs``, fewer products), G dense
+    ``(n_lp, m)``, ``lp_w`` the weights of its rows. One jit-compiled XLA computation per
+    problem layout, in float64."""
+    with jax.enable_x64(True):
+        M, L = _schur_jit(terms, Xs, Zs, G, lp_w, m)
+        return np.array(M), np.array(L)
+
+
+def kernel_terms(gr: Group) -> dict:
+    """The arrays of a group that :func:`schur_complement` uses, as JAX arrays."""
+    with jax.enable_x64(True):
+        return {k: jnp.asarray(v) for k, v in dict(
+            dense=gr.dense, A_dense=gr.A_dense, pivots=gr.pivots, y_index=gr.y_index, Y=gr.Y,
+            piv_vars=gr.piv_vars, V=gr.V, eig_lam=gr.eig_lam, eig_vars=gr.eig_vars,
+            eig_seg=gr.eig_seg).items()}
+
+
+def factor(M: np.ndarray, L: np.ndarray):
+    """``cho_factor``-style ``(c, lower)``: ``(L^T, False)`` if L (C-ordered, lower) is finite
+    (the factorisation succeeded; L^T is the upper factor in Fortran order, which LAPACK takes
+    without a copy), else the factor of ``M`` with the smallest diagonal regularisation that
+    works."""
+    if np.all(np.isfinite(L)):
+        return L.T, False
+    scale = max(float(np.max(np.abs(np.diag(M)))), 1e-300)
+    for reg in (1e-14, 1e-12, 1e-10, 1e-8):
+        try:
+            return sla.cho_factor(M + reg * scale * np.eye(M.shape[0]), lower=True,
+                                  check_finite=False)
+        except np.linalg.LinAlgError:
+            continue
+    raise np.linalg.LinAlgError("the Schur complement is not positive definite")
