@@ -27,6 +27,9 @@ from jaxverify import find_pendulum_weights, load_weights, network_from_weights,
 from jaxverify.bounds import Interval, crown_jit, ibp
 from jaxverify.certificates import certify_event_triggered
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _rows import row  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 COMMAND = ".venv/bin/python benchmarks/bounds_widths.py"
 
@@ -78,13 +81,19 @@ def areas() -> list[dict]:
     return out
 
 
-def quick_rows() -> list[dict]:
-    """Rows for benchmarks/run.py: the output layer's width ratio CROWN / IBP per network."""
+ROWS = ("CROWN / IBP output width: paper 2-32-32-1", "CROWN / IBP output width: random 2-16-16-1")
+"""The rows of benchmarks/run.py's table (one per network, the output layer's width)."""
+
+
+def rows(quick: bool) -> list[dict]:
+    """benchmarks/run.py's rows (widths only in either form: they take a second)."""
     table = widths_table()
-    last = {r["network"]: r for r in table}  # the output layer is each network's last row
-    return [{"name": f"CROWN / IBP output width, {name}", "ratio": r["ratio"],
-             "detail": f"{r['crown_width']:.4g} vs {r['ibp_width']:.4g}",
-             "command": f"{COMMAND} --quick"} for name, r in last.items()]
+    last = {r["network"]: r for r in table}  # each network's last row is its output layer
+    out = []
+    for name, (title, r) in zip(ROWS, last.items()):
+        out.append(row(name, r["ratio"], f"{r['crown_width']:.4g} vs {r['ibp_width']:.4g} "
+                                         f"({title})", f"{COMMAND} --quick", r))
+    return out
 
 
 def main(argv=None) -> int:

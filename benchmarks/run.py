@@ -9,8 +9,7 @@ computations an earlier one compiled: each ratio compares two measurements taken
 within one benchmark. Ratios are reported, never asserted. Writes
 benchmarks/results/run[_quick].json (every row, with its raw results) and prints the table.
 
-Adding a benchmark (for example "CROWN vs IBP interval widths", ``benchmarks/bounds.py``):
-give the module ``ROWS`` (its row names, a literal tuple) and ``rows(quick: bool) -> list[dict]`` (rows made
+Adding a benchmark: give the module ``ROWS`` (its row names, a literal tuple) and ``rows(quick: bool) -> list[dict]`` (rows made
 with ``benchmarks/_rows.row``; see that module), and add its name to :data:`BENCHMARKS`. The
 test then expects its rows in the table; its ratio need not be a time (a width ratio is fine).
 """
@@ -29,9 +28,10 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-BENCHMARKS = ("sdp_solve", "rollout_throughput", "validate_throughput", "training")
+BENCHMARKS = ("sdp_solve", "rollout_throughput", "validate_throughput", "training",
+              "bounds_widths")
 """Benchmark modules of this directory, in table order (each: ``ROWS`` and ``rows(quick)``).
-Add new ones here (e.g. ``"bounds"`` for CROWN vs IBP interval widths)."""
+Add new ones here."""
 
 
 def result_path(quick: bool) -> Path:

@@ -25,11 +25,21 @@ from jaxverify.errors import JaxVerifyError
 __all__ = ["CACHE_ENV", "EXIT_USAGE", "CLIError", "build_parser", "main"]
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxverify")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxverify",
         description="Verify neural-network feedback controllers with aperiodic sampling.",
     )
+    parser.add_argument("--version", action="version", version=f"jaxverify {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     for command in (simulate, certify, validate, check, train):
         command.add_parser(sub)

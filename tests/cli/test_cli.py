@@ -162,3 +162,12 @@ def test_simulate_takes_the_trigger_from_a_certificate(tmp_path, paper_weights_d
 def test_certify_xi_ratio_is_for_the_triggered_schemes_only(capsys):
     assert main(["certify", "--scheme", "periodic", "--xi-ratio", "1"]) == EXIT_USAGE
     assert "--xi-ratio" in capsys.readouterr().err
+
+
+def test_version(capsys):
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"jaxverify {version('jaxverify')}"
