@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import jax
 import pytest
@@ -144,10 +143,14 @@ def test_sigint_stops_a_long_simulation_between_segments(tmp_path, weights):
     """A real SIGINT while `jaxverify simulate --steps 10000000` runs (after its first
     progress line): exit 130 within seconds, no traceback, the steps completed in --json."""
     js = tmp_path / "long.json"
-    exe = Path(sys.executable).with_name("jaxverify")
+    argv = ["simulate", "--weights", weights, "--steps", "10000000", "--json", str(js)]
+    # The entry point's code, with Ctrl-C's KeyboardInterrupt set up explicitly: a test run
+    # started in the background (`make test &`, CI runners) ignores SIGINT, its children
+    # inherit that and Python then installs no handler; a terminal's foreground process has it.
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            f"from jaxverify.cli import main; sys.exit(main({argv!r}))")
     proc = subprocess.Popen(
-        [str(exe), "simulate", "--weights", weights, "--steps", "10000000", "--json", str(js)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "JAXVERIFY_CACHE_DIR": "off"})
     try:
         first = proc.stderr.readline()  # the progress line, once the run has taken 2 s
