@@ -10,6 +10,8 @@ Pure ``jnp`` functions: they work under ``jit``, ``vmap`` and ``grad``.
 
 from __future__ import annotations
 
+from itertools import combinations
+from math import comb
 from typing import Sequence
 
 import jax
@@ -329,13 +331,7 @@ _BISECTION_STEPS = 64
 
 
 def _subsets(rows: int, n: int) -> np.ndarray:
-    from itertools import combinations
     return np.array(list(combinations(range(rows), n)), dtype=np.int32).reshape(-1, n)
-
-
-def _subset_count(rows: int, n: int) -> int:
-    from math import comb
-    return comb(rows, n)
 
 
 def polytope_max(C, W1, p_bar):
@@ -355,9 +351,9 @@ def polytope_max(C, W1, p_bar):
     """
     W1 = jnp.asarray(W1)
     a1, n = W1.shape
-    if _subset_count(a1, n) > MAX_SUBSETS:
+    if comb(a1, n) > MAX_SUBSETS:
         raise SettingError(f"expected at most {MAX_SUBSETS} subsets of {n} rows of W1, got "
-                           f"C({a1}, {n}) = {_subset_count(a1, n)}; bound over the box instead")
+                           f"C({a1}, {n}) = {comb(a1, n)}; bound over the box instead")
     dtype = jnp.result_type(C, W1, p_bar)
     C, W1 = jnp.asarray(C, dtype), W1.astype(dtype)
     p_bar = jnp.broadcast_to(jnp.asarray(p_bar, dtype), (a1,))
@@ -447,7 +443,7 @@ def crown(net: Network, p_bar, domain: str = "polytope") -> tuple[Interval, ...]
     a1, n = W[0].shape
     dtype = jnp.result_type(W[0], p_bar)
     p_bar = jnp.broadcast_to(jnp.asarray(p_bar, dtype), (a1,))
-    if domain == "polytope" and _subset_count(a1, n) > MAX_SUBSETS:
+    if domain == "polytope" and comb(a1, n) > MAX_SUBSETS:
         domain = "box"
     W1 = jnp.asarray(W[0], dtype)
 
