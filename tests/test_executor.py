@@ -255,6 +255,41 @@ def test_monte_carlo_on_ray_equals_local_though_a_worker_dies(ray_cluster, tmp_p
 
 
 @needs_ray
+def test_empirical_roa_and_falsifier_on_ray_equal_local(ray_cluster):
+    """The empirical RoA's chunks (rounds of growth and the final grid, 3+ chunks each) and
+    the falsifier's vartheta groups as Ray tasks: the same masks, boxes, scores and
+    counterexamples as the local run, bit for bit."""
+    from jaxverify.executor import RayExecutor
+    from jaxverify.validation import empirical_roa, falsify
+
+    out = {}
+    with jax.enable_x64(True):
+        loop, net, trig, P1 = _mc_setup()
+        P = np.zeros((loop.z, loop.z))
+        P[:2, :2] = P1
+        for name, ex in (("local", None), ("ray", RayExecutor(max_in_flight=4))):
+            roa = empirical_roa(loop, net, trig, P1, grid=11, steps=120, varthetas=[1, 3],
+                                chunk_size=15, max_rounds=2, p_bar=0.35, phi=0.73,
+                                executor=ex)
+            fal = falsify(loop, net, trig, P, P1, key=jax.random.key(3), starts=12,
+                          iterations=4, steps=60, varthetas=[1, 3], p_bar=0.35, phi=0.73,
+                          executor=ex)
+            out[name] = roa, fal
+            if ex is not None:  # the rings' 40 points, the grid's 121, the 2 varthetas
+                tasks = [s["tasks"] for s in ex.stats]
+                assert len(tasks) >= 3 and set(tasks[:-2]) == {3} and tasks[-2:] == [9, 2]
+    (roa_l, fal_l), (roa_r, fal_r) = out["local"], out["ray"]
+    assert roa_r.rounds == roa_l.rounds and np.array_equal(roa_r.box, roa_l.box)
+    assert np.array_equal(roa_r.mask, roa_l.mask) and roa_l.mask.any()
+    assert np.array_equal(roa_r.valid_mask, roa_l.valid_mask)
+    assert roa_r.area == roa_l.area and roa_r.valid_area == roa_l.valid_area
+    assert fal_r.best_violation == fal_l.best_violation and fal_l.best_violation
+    assert fal_r.flagged_starts == fal_l.flagged_starts and fal_r.starts == fal_l.starts == 12
+    assert [(c.score, c.vartheta, c.value) for c in fal_r.counterexamples] == [
+        (c.score, c.vartheta, c.value) for c in fal_l.counterexamples]
+
+
+@needs_ray
 def test_retries_are_bounded_and_errors_come_in_order(ray_cluster):
     from jaxverify.errors import ExecutorError
     from jaxverify.executor import RayExecutor, TaskFailure

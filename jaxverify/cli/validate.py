@@ -113,8 +113,10 @@ def add_parser(sub) -> None:
                         "sample trajectories from the boundary with their "
                         "transmissions, the region and range lines, and counterexample initial "
                         "states")
-    add_executor_args(p, "the Monte-Carlo chunks (--chunk-size samples each, drawn by sample "
-                         "index: the counts do not depend on where they run)")
+    add_executor_args(p, "the Monte-Carlo and empirical-RoA chunks (--chunk-size samples or "
+                         "grid points each; samples drawn by sample index) and the falsifier's "
+                         "search, one task per vartheta: the report does not depend on where "
+                         "they run")
     p.add_argument("--config", default=None, metavar="FILE.toml", help=CONFIG_HELP)
     p.set_defaults(handler=run, config_parser=p)
 

@@ -28,8 +28,10 @@ points (the cap, the rounds or the fixed box cut the converged set).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -37,6 +39,7 @@ import numpy as np
 from jaxverify._progress import progress_line
 from jaxverify.certificates.result import Ellipsoid
 from jaxverify.errors import SettingError, ShapeError
+from jaxverify.executor import LocalExecutor
 from jaxverify.simulate import CONVERGE_TOL
 from jaxverify.validation.monte_carlo import (
     DIVERGE_BOUND,
@@ -199,11 +202,35 @@ def _grow(box, faces, cap) -> np.ndarray:
     return np.stack([lo, hi], axis=1)
 
 
+class _GridSpec(NamedTuple):
+    """What every chunk of grid points needs (sent once per :meth:`map`)."""
+
+    loop: object
+    net: object
+    trigger: object
+    steps: int
+    vts: tuple | None
+    converge_tol: float
+    flag_kw: dict
+    checks: tuple
+
+
+def _grid_chunk(spec: _GridSpec, pts: np.ndarray):
+    """One chunk of grid points ``(c, n)``: converged for every vartheta ``(c,)`` and, per
+    check, failed for some vartheta ``{name: (c,)}``. One task of the executor."""
+    summ = jax.tree.map(lambda a: np.asarray(a)[None] if spec.vts is None else np.asarray(a),
+                        _summaries(spec.loop, spec.net, spec.trigger, pts, spec.steps, spec.vts,
+                                   chunk_size=len(pts), progress=False,
+                                   converge_tol=spec.converge_tol))
+    flags = _chunk_flags(summ, **spec.flag_kw)
+    return summ.converged.all(axis=0), {k: flags[k][0].any(axis=0) for k in spec.checks}
+
+
 def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: int,
                   varthetas=None, converge_tol: float = CONVERGE_TOL,
                   chunk_size: int | None = None, progress=False, max_box=None,
                   max_rounds: int = ROA_MAX_ROUNDS, p_bar=None, phi=None, u_max_assumed=None,
-                  u_bound=None) -> EmpiricalRoA:
+                  u_bound=None, executor=None) -> EmpiricalRoA:
     """The converged and the valid set (module docstring) on a ``grid^n`` grid over a box
     grown from ``box`` (``(n, 2)`` lower/upper bounds; default: ``ROA_BOX_SCALE`` times the
     ellipsoid's bounding box ``|x_i| <= sqrt((P1^-1)_ii)``).
@@ -225,6 +252,8 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
         u_bound: ``(m,)`` or scalar bound on the applied ``|u|`` the certificate relies on
             (its ``settings["u_bound"]``); None: not checked.
         progress: a progress line after each chunk (:mod:`jaxverify._progress`).
+        executor: where the chunks run (:mod:`jaxverify.executor`; None: here, one after the
+            other); the result is the same whatever the executor.
 
     Raises:
         SettingError: ``grid`` not an int >= 1, ``grid ** n > MAX_GRID_POINTS``,
@@ -267,30 +296,33 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
     checks = tuple(k for k, on in zip(VALID_CHECKS, (
         phi is not None, pb is not None, u_max_assumed is not None, ub is not None, True)) if on)
 
+    ex = LocalExecutor() if executor is None else executor
+    spec = _GridSpec(loop, net, trigger, steps, vts, converge_tol, flag_kw, checks)
+
     def simulate(bx, flat, what, line):
         """Converged and per-check failure flags of the grid points ``flat`` over ``bx``."""
         axes = tuple(np.linspace(lo, hi, grid) for lo, hi in bx)
         size = total if flat is None else len(flat)
         c_len = min(size, chunk)
-        conv, inside = np.zeros(size, bool), np.zeros(size, bool)
-        bad = {k: np.zeros(size, bool) for k in checks}
         kind = "grid" if flat is None else "boundary"
         n_chunks = math.ceil(size / c_len)
-        for c in range(n_chunks):
+
+        def points(c):
             start, stop = c * c_len, min(size, (c + 1) * c_len)
             ids = np.arange(start, stop) if flat is None else flat[start:stop]
             sub = np.unravel_index(ids, (grid,) * n)
-            pts = np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
-            summ = jax.tree.map(lambda a: np.asarray(a)[None] if vts is None else np.asarray(a),
-                                _summaries(loop, net, trigger, pts, steps, vts, chunk_size=c_len,
-                                           progress=False, converge_tol=converge_tol))
-            conv[start:stop] = summ.converged.all(axis=0)
-            inside[start:stop] = ell.contains(pts)
-            flags = _chunk_flags(summ, **flag_kw)
+            return np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
+
+        conv, bad = [], {k: [] for k in checks}
+        for c, (conv_c, bad_c) in enumerate(ex.map(functools.partial(_grid_chunk, spec),
+                                                   map(points, range(n_chunks)))):
+            conv.append(conv_c)
             for k in checks:
-                bad[k][start:stop] = flags[k][0].any(axis=0)
-            line.update(f"{what}chunk {c + 1}/{n_chunks}, {stop}/{size} {kind} points")
-        return axes, conv, inside, bad
+                bad[k].append(bad_c[k])
+            line.update(f"{what}chunk {c + 1}/{n_chunks}, {min(size, (c + 1) * c_len)}/{size} "
+                        f"{kind} points")
+        inside = np.concatenate([ell.contains(points(c)) for c in range(n_chunks)])
+        return axes, np.concatenate(conv), inside, {k: np.concatenate(v) for k, v in bad.items()}
 
     boxes = [box]
     line = progress_line(progress, "empirical_roa")

@@ -38,7 +38,9 @@ float64; only a confirmed violation is reported.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +49,7 @@ import optax
 
 from jaxverify._progress import progress_line
 from jaxverify.errors import SettingError, ShapeError
+from jaxverify.executor import LocalExecutor
 from jaxverify.simulate import CONVERGE_TOL, rollout, rollout_many
 from jaxverify.validation.sampling import chol_factor, unit_ball
 from jaxverify.triggers import DynamicEventTrigger, Periodic, SelfTrigger
@@ -137,6 +140,46 @@ def _opt_step(thetas, opt_state, best, best_thetas, lr, vts, which, loop, net, t
 
 
 _opt_step_jit = jax.jit(_opt_step, static_argnames=("steps", "kind", "names"))
+
+
+class _SearchSpec(NamedTuple):
+    """What the search of every vartheta group needs (sent once per :meth:`map`)."""
+
+    loop: object
+    net: object
+    trigger: object
+    ctx: dict
+    LinvT: object
+    which: object
+    learning_rate: float
+    steps: int
+    kind: str
+    names: tuple
+    iterations: int
+    dtype: object
+
+
+def _search_group(spec: _SearchSpec, line, item):
+    """Adam from the starts of one vartheta group, ``item = (g, vartheta, thetas (G, n))``:
+    the best score of every start and its parameter (NumPy). One task of :func:`falsify`'s
+    executor: the groups are searched independently (Adam acts element by element), so the
+    result is the same whatever runs it. ``line``: the caller's progress line, or None."""
+    g, vt, thetas0 = item
+    thetas = jnp.asarray(thetas0, spec.dtype)[None]
+    vts = jnp.asarray([vt], jnp.int32)
+    opt_state = optax.chain(optax.zero_nans(), optax.adam(spec.learning_rate)).init(thetas)
+    best = jnp.full(thetas.shape[:2], -jnp.inf, spec.dtype)
+    best_thetas = thetas
+    lr = jnp.asarray(spec.learning_rate, spec.dtype)
+    for it in range(spec.iterations + 1):  # the last pass only scores the final parameters
+        thetas_new, opt_state, best, best_thetas = _opt_step_jit(
+            thetas, opt_state, best, best_thetas, lr, vts, spec.which, spec.loop, spec.net,
+            spec.trigger, spec.ctx, spec.LinvT, steps=spec.steps, kind=spec.kind,
+            names=spec.names)
+        thetas = thetas_new if it < spec.iterations else thetas
+        if line is not None and (it % 10 == 0 or it == spec.iterations):
+            line.update(f"vartheta group {g + 1}: iteration {it}/{spec.iterations}")
+    return np.asarray(best[0]), np.asarray(best_thetas[0])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -264,7 +307,7 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
             learning_rate: float = 0.05, p_bar=None, phi=None, steps: int = 400,
             varthetas=None, scores=None, max_counterexamples: int = 5,
             confirm_tol: float | None = None, resimulate_limit: int = 32,
-            progress=False) -> FalsifierReport:
+            progress=False, executor=None) -> FalsifierReport:
     """Maximise each violation score by Adam from many starts at once (see the module
     docstring for the parametrisation, the scores and the treatment of trigger decisions).
 
@@ -285,6 +328,9 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
         confirm_tol: a re-simulated score above it is a violation (default 1e-4 in float32,
             1e-9 in float64 rollouts).
         progress: a progress line on stderr every few iterations.
+        executor: where the search of each vartheta group runs (:mod:`jaxverify.executor`;
+            None: here, one group after the other); the re-simulations run here. The report
+            is the same whatever the executor.
     """
     t0 = time.perf_counter()
     kind = scheme_kind(trigger)
@@ -319,35 +365,37 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
     G = S * per
     y = unit_ball(key, n, Vg * G, 0.5) * INIT_RADIUS
     r = np.linalg.norm(y, axis=1, keepdims=True)
-    thetas = jnp.asarray((np.arctanh(r) * y / np.where(r > 0, r, 1.0)).reshape(Vg, G, n), dtype)
+    thetas = (np.arctanh(r) * y / np.where(r > 0, r, 1.0)).reshape(Vg, G, n).astype(dtype)
     which_np = np.repeat(np.arange(S), per)
-    which = jnp.asarray(which_np, jnp.int32)
-    vts = jnp.asarray(np.ones(1, np.int32) if vts_list is None else np.asarray(vts_list, np.int32))
-    opt = optax.chain(optax.zero_nans(), optax.adam(learning_rate))
-    opt_state = opt.init(thetas)
-    best = jnp.full((Vg, G), -jnp.inf, dtype)
-    best_thetas = thetas
-    lr = jnp.asarray(learning_rate, dtype)
+    vts = np.ones(1, np.int32) if vts_list is None else np.asarray(vts_list, np.int32)
     LinvT_j = jnp.asarray(LinvT, dtype)
+    spec = _SearchSpec(loop, net, trigger, ctx, LinvT_j, jnp.asarray(which_np, jnp.int32),
+                       float(learning_rate), int(steps), kind, names, int(iterations), dtype)
+    ex = LocalExecutor() if executor is None else executor
     line = progress_line(progress, "falsify")
+    here = ex.name == "local"  # a task's own progress line only where it runs here
+    task = functools.partial(_search_group, spec, line if here else None)
+    groups = [(g, int(vts[g]), thetas[g]) for g in range(Vg)]
+    found_best, found_thetas = [], []
     try:
-        for it in range(iterations + 1):  # the last pass only scores the final parameters
-            thetas_new, opt_state, best, best_thetas = _opt_step_jit(
-                thetas, opt_state, best, best_thetas, lr, vts, which, loop, net, trigger, ctx,
-                LinvT_j, steps=int(steps), kind=kind, names=names)
-            thetas = thetas_new if it < iterations else thetas
-            if progress and (it % 10 == 0 or it == iterations):
-                b = [float(np.max(np.asarray(best)[:, which_np == s])) for s in range(S)]
-                line.update(f"iteration {it}/{iterations}, best "
-                            + ", ".join(f"{nm} {v:.3g}" for nm, v in zip(names, b)))
+        for g, (b, th) in enumerate(ex.map(task, groups, on_start=None if here else (
+                lambda g: line.update(f"vartheta group {g + 1}/{Vg} submitted")))):
+            found_best.append(b)
+            found_thetas.append(th)
+            if progress:
+                line.update(f"vartheta group {g + 1}/{Vg} done, best " + ", ".join(
+                    f"{nm} {float(np.max(np.stack(found_best)[:, which_np == s])):.3g}"
+                    for s, nm in enumerate(names)))
     finally:
         line.close()
+    best = np.stack(found_best)
+    best_thetas = jnp.asarray(np.stack(found_thetas), dtype)
 
     flat = np.asarray(best).reshape(-1)
     x0s = np.asarray(jax.vmap(lambda th: _theta_to_x0(th, LinvT_j))(
         best_thetas.reshape(-1, n)), np.float64)
     score_of = np.tile(which_np, Vg)
-    vt_of = np.repeat(np.asarray(vts), G)
+    vt_of = np.repeat(vts, G)
     best = [flat[score_of == s] for s in range(S)]  # per score, over its starts
     elems = [np.flatnonzero(score_of == s) for s in range(S)]
     # Re-simulate the best flagged starts of every search (at least its best start), and score

@@ -149,7 +149,9 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
     the applied ``|u| <= settings["u_bound"]`` where recorded; its box grows up to
     ``roa_max_box`` for at most ``roa_rounds`` rounds
     (:func:`~jaxverify.validation.empirical_roa.empirical_roa`'s ``max_box``, ``max_rounds``).
-    ``executor``: where the Monte-Carlo chunks run (:func:`monte_carlo`; None: here).
+    ``executor``: where the Monte-Carlo chunks, the empirical RoA's chunks and the falsifier's
+    vartheta groups run (:mod:`jaxverify.executor`; None: here); the report is the same
+    whatever the executor.
 
     Raises:
         CertificateFormatError: a needed field is missing or does not fit the loop.
@@ -207,7 +209,7 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
                 converge_tol=converge_tol, chunk_size=chunk_size, progress=progress,
                 max_box=roa_max_box, max_rounds=roa_rounds, p_bar=p_bar, phi=phi,
                 u_max_assumed=u_max, u_bound=None if u_bound is None else
-                np.asarray(u_bound, np.float64))
+                np.asarray(u_bound, np.float64), executor=executor)
             times["empirical_roa_s"] = parts["roa"].seconds
         phase, t_phase = "falsifier", time.perf_counter()
         if falsify:
@@ -215,7 +217,7 @@ def validate_certificate(cert: Certificate, loop, net, *, key, samples: int = 10
                 loop, net, trigger, P, P1, key=k_f, starts=falsify_starts,
                 iterations=falsify_iterations, learning_rate=learning_rate, p_bar=p_bar,
                 phi=phi, steps=min(int(falsify_steps), int(steps)), varthetas=varthetas,
-                progress=progress)
+                progress=progress, executor=executor)
             times["falsifier_s"] = time.perf_counter() - t_phase
         phase, t_phase = "diagnosis", time.perf_counter()
         if diagnose:
