@@ -26,6 +26,16 @@ def x_minus_sin_x(nu):
     return nu - jnp.sin(nu)
 
 
+class _Optional:
+    def __repr__(self) -> str:
+        return "OPTIONAL"
+
+
+OPTIONAL = _Optional()
+"""The default of a parameter that may be left out (None in ``Nonlinearity.params``; its row's
+functions say what that means); a default of None means required."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Row:
     """One kind of nonlinearity: its parameters and its facts as functions of ``(phi, params)``.
@@ -33,7 +43,8 @@ class Row:
     Attributes:
         name: The name in system files, e.g. ``"saturation"``.
         text: How messages name it, e.g. ``"x - sin x"``.
-        params: Parameter names and their defaults (None: required).
+        params: Parameter names and their defaults (None: required; :data:`OPTIONAL`: may be
+            left out).
         fn: ``(nu, params) -> omega``, in JAX.
         sector, slope, bound: ``(phi, params) -> facts`` (``slope`` None: not slope-restricted).
         check: ``params -> None``, raises :class:`SettingError` for invalid parameters.
@@ -43,7 +54,7 @@ class Row:
 
     name: str
     text: str
-    params: tuple[tuple[str, float | None], ...]
+    params: tuple[tuple[str, float | _Optional | None], ...]
     fn: Callable
     sector: Callable[[float, dict], tuple[float, float]]
     slope: Callable[[float, dict], tuple[float, float]] | None
@@ -104,7 +115,7 @@ NONLINEARITIES: dict[str, Row] = {row.name: row for row in (
         bound=lambda phi, p: max(0.0, phi - p["width"]), check=_nonnegative("width"),
         source="nu - clip(nu, -width, width): slope in {0, 1}, dz(phi)/phi = 1 - width/phi"),
     Row("sector", "a sector-bounded uncertainty", (("lower", None), ("upper", None),
-                                                    ("gain", None)),
+                                                    ("gain", OPTIONAL)),
         lambda nu, p: _sector_gain(p) * nu,  # simulated as the linear member omega = gain nu
         sector=lambda phi, p: (p["lower"], p["upper"]), slope=None,
         bound=lambda phi, p: max(abs(p["lower"]), abs(p["upper"])) * phi,
@@ -139,11 +150,10 @@ class Nonlinearity:
         if unknown:
             raise SettingError(f"expected parameters of {row.name} among {sorted(allowed)}, got "
                                f"{unknown}")
-        missing = sorted(k for k, d in allowed.items() if d is None and k not in given
-                         and not (row.name == "sector" and k == "gain"))
+        missing = sorted(k for k, d in allowed.items() if d is None and k not in given)
         if missing:
             raise SettingError(f"expected the parameters {missing} of {row.name}")
-        full = tuple((k, None if given.get(k, d) is None else float(given.get(k, d)))
+        full = tuple((k, None if (v := given.get(k, d)) is None or v is OPTIONAL else float(v))
                      for k, d in row.params)
         object.__setattr__(self, "params", full)
         row.check(self._p)

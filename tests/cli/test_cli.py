@@ -1,4 +1,7 @@
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -171,3 +174,12 @@ def test_version(capsys):
         main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"jaxverify {version('jaxverify')}"
+
+
+def test_python_m_jaxverify_is_the_command():
+    from importlib.metadata import version
+
+    proc = subprocess.run([sys.executable, "-m", "jaxverify", "--version"], capture_output=True,
+                          text=True, timeout=120, cwd=Path(__file__).resolve().parents[2])
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"jaxverify {version('jaxverify')}"

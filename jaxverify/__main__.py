@@ -1,0 +1,7 @@
+"""``python -m jaxverify``: the same as the ``jaxverify`` command."""
+
+import sys
+
+from jaxverify.cli import main
+
+sys.exit(main())
