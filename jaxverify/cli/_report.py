@@ -195,7 +195,8 @@ def _roa_section(docs, config) -> list[str]:
               "at vartheta_max only). " + SOUND_AREA_REASON, ""]
     lines += _reasons(docs)
     lines += _figure(docs, "grid_etc_paper", "RoA ellipses and region lines |W1_j x| = "
-                     "delta_rho over the delta_rho x delta_sigma grid, paper profile (sound=False)")
+                     "delta_rho over the delta_rho x delta_sigma grid, paper profile (sound=False); "
+                     "equal ellipses are drawn once, labelled with every point that gave them")
     lines += _figure(docs, "grid_etc_sound", "The same grid, sound profile (the paper's points "
                      "are infeasible; delta_rho = 0.1 added)")
     vts = ", ".join(str(v) for v in config.varthetas)

@@ -202,7 +202,7 @@ def _run_roa(ctx, s: dict) -> dict:
     from jaxverify.errors import JaxVerifyError
     from jaxverify.plots import plot_roa, save_figure
 
-    rows, certs, labels = [], [], []
+    rows, certs, points = [], [], []
     for i, point in enumerate(s["points"], start=1):
         ctx.line.update(f"{ctx.current} {i}/{len(s['points'])} {point}")
         try:
@@ -214,7 +214,8 @@ def _run_roa(ctx, s: dict) -> dict:
         rows.append({"point": point, **cert_record(cert)})
         if cert.verified:
             certs.append(cert)
-            labels.append(", ".join(f"{k}={v:g}" for k, v in point.items()))
+            points.append(point)
+    certs, labels = _equal_ellipses_once(certs, points)
     rel = f"figures/{ctx.current}.png"
     fig = plot_roa(certs, None, np.asarray(ctx.net.weights[0]), phi=0.73, labels=labels)
     fig.axes[0].set_title(f"{s['title']}\n({s['base']['profile']} profile"
@@ -222,6 +223,29 @@ def _run_roa(ctx, s: dict) -> dict:
                           fontsize=9)
     save_figure(fig, ctx.out / rel)
     return {"rows": rows, "figure": rel, "files": [rel]}
+
+
+ELLIPSE_RTOL = 1e-3
+"""Two certified ellipses are drawn as one when their ``P1`` differ by less than this
+(relative, Frobenius norm): e.g. the paper profile's delta_sigma leaves the ellipse unchanged."""
+
+
+def _equal_ellipses_once(certs: list, points: list[dict]) -> tuple[list, list[str]]:
+    """The certificates with one per group of equal ellipses (the first of each), and their
+    labels: ``k=v`` of every setting, the values of a group joined by ``/``
+    (``delta_rho=0.25, delta_sigma=0.97/1/1.03``)."""
+    groups: list[tuple[np.ndarray, object, list[dict]]] = []
+    for cert, point in zip(certs, points):
+        P1 = cert.ellipsoid.P1
+        for P, _, members in groups:
+            if np.linalg.norm(P1 - P) <= ELLIPSE_RTOL * np.linalg.norm(P):
+                members.append(point)
+                break
+        else:
+            groups.append((P1, cert, [point]))
+    labels = [", ".join(f"{k}=" + "/".join(dict.fromkeys(f"{m[k]:g}" for m in members))
+                        for k in members[0]) for _, _, members in groups]
+    return [cert for _, cert, _ in groups], labels
 
 
 def _run_validation(ctx, s: dict) -> dict:

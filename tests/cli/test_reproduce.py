@@ -191,3 +191,26 @@ def test_a_failed_certificate_fails_the_stages_that_need_it(first_run, tmp_path,
         in report
     assert "| `grid_etc_paper` | RoA grid, paper profile | done | reused from an earlier run" \
         in report  # not selected: its finished file is still reported
+
+
+def test_equal_ellipses_are_drawn_once_with_joined_labels():
+    """The paper profile's delta_sigma leaves the ellipse unchanged: the grid figure draws
+    each ellipse once, labelled with every setting that gave it."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from jaxverify.cli._reproduce_stages import ELLIPSE_RTOL, _equal_ellipses_once
+
+    def cert(P1):
+        return SimpleNamespace(ellipsoid=SimpleNamespace(P1=np.asarray(P1, float)))
+
+    a, b = np.diag([2.0, 0.5]), np.diag([1.0, 0.25])
+    near = a * (1 + ELLIPSE_RTOL / 10)
+    certs = [cert(a), cert(near), cert(b), cert(a * (1 + 10 * ELLIPSE_RTOL))]
+    points = [{"delta_rho": 0.25, "delta_sigma": 0.97}, {"delta_rho": 0.25, "delta_sigma": 1.0},
+              {"delta_rho": 0.35, "delta_sigma": 0.97}, {"delta_rho": 0.25, "delta_sigma": 1.03}]
+    kept, labels = _equal_ellipses_once(certs, points)
+    assert [c is certs[i] for i, c in zip((0, 2, 3), kept)] == [True] * 3 and len(kept) == 3
+    assert labels == ["delta_rho=0.25, delta_sigma=0.97/1", "delta_rho=0.35, delta_sigma=0.97",
+                      "delta_rho=0.25, delta_sigma=1.03"]
