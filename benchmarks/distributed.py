@@ -1,7 +1,7 @@
 """Local vs Ray executor on this machine, measured side by side in one run, and a projection to
 N machines from the measured inputs (README, "Beyond one machine (Ray)").
 
-    /work/venv_ray/bin/python benchmarks/distributed.py [--quick] [--samples 100000] [--steps 2000]
+    .venv/bin/python benchmarks/distributed.py [--quick] [--samples 100000] [--steps 2000]
 
 1. The paper's 9-point grid (``certify --profile paper --grid delta_rho=0.25,0.35,0.45 --grid
    delta_sigma=0.97,1,1.03``, the paper's network), ``--executor local`` then ``--executor

@@ -135,5 +135,6 @@ def test_the_layers_import_downwards_only():
               if m != "jaxverify" and layer(t) > layer(m) and layer(m) > 0]
     assert upward == []
     core = [(m, t) for m, ts in edges.items() for t in ts
-            if layer(m) == 0 and m not in ("jaxverify", "jaxverify.plots") and layer(t) > 0]
+            if layer(m) == 0 and m not in ("jaxverify", "jaxverify.plots", "jaxverify.__main__")
+            and layer(t) > 0]  # __main__: `python -m jaxverify`, the command itself
     assert core == []

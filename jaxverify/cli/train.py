@@ -215,7 +215,8 @@ def add_parser(sub) -> None:
         epilog=exit_codes_epilog("the final certificate is not verified or its validation "
                                  "FAILED"))
     p.add_argument("--out", required=True, help="directory for every output (created)")
-    add_executor_args(p, "the final stage's Monte-Carlo chunks and trigger sweep members")
+    add_executor_args(p, "the final stage's trigger sweep members and its validation's tasks "
+                         "(Monte-Carlo and empirical-RoA chunks, falsifier groups)")
     p.add_argument("--config", help="TOML file of settings (keys named as the flags)")
     p.add_argument("--stage", choices=(*STAGES, "all"), default="all",
                    help="run one stage (reading the earlier ones' outputs) or all")
