@@ -314,13 +314,16 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
             return np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
 
         conv, bad = [], {k: [] for k in checks}
-        for c, (conv_c, bad_c) in enumerate(ex.map(functools.partial(_grid_chunk, spec),
-                                                   map(points, range(n_chunks)))):
-            conv.append(conv_c)
-            for k in checks:
-                bad[k].append(bad_c[k])
-            line.update(f"{what}chunk {c + 1}/{n_chunks}, {min(size, (c + 1) * c_len)}/{size} "
-                        f"{kind} points")
+        results = ex.map(functools.partial(_grid_chunk, spec), map(points, range(n_chunks)))
+        try:
+            for c, (conv_c, bad_c) in enumerate(results):
+                conv.append(conv_c)
+                for k in checks:
+                    bad[k].append(bad_c[k])
+                line.update(f"{what}chunk {c + 1}/{n_chunks}, {min(size, (c + 1) * c_len)}/"
+                            f"{size} {kind} points")
+        finally:
+            results.close()  # stopped early (Ctrl-C): the chunks running elsewhere are cancelled
         inside = np.concatenate([ell.contains(points(c)) for c in range(n_chunks)])
         return axes, np.concatenate(conv), inside, {k: np.concatenate(v) for k, v in bad.items()}
 

@@ -377,9 +377,10 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
     task = functools.partial(_search_group, spec, line if here else None)
     groups = [(g, int(vts[g]), thetas[g]) for g in range(Vg)]
     found_best, found_thetas = [], []
+    results = ex.map(task, groups, on_start=None if here else (
+        lambda g: line.update(f"vartheta group {g + 1}/{Vg} submitted")))
     try:
-        for g, (b, th) in enumerate(ex.map(task, groups, on_start=None if here else (
-                lambda g: line.update(f"vartheta group {g + 1}/{Vg} submitted")))):
+        for g, (b, th) in enumerate(results):
             found_best.append(b)
             found_thetas.append(th)
             if progress:
@@ -387,6 +388,7 @@ def falsify(loop, net, trigger, P, P1, *, key, starts: int = 256, iterations: in
                     f"{nm} {float(np.max(np.stack(found_best)[:, which_np == s])):.3g}"
                     for s, nm in enumerate(names)))
     finally:
+        results.close()  # stopped early (Ctrl-C): the groups still running elsewhere are cancelled
         line.close()
     best = np.stack(found_best)
     best_thetas = jnp.asarray(np.stack(found_thetas), dtype)
