@@ -1,12 +1,16 @@
 """Helpers shared by the tests (imported as ``tests.helpers``; fixtures stay in conftest.py).
 
 ``small_net``, ``spd``, ``random_variables``: random bias-free weights and decision variables
-for the LMI identity tests. ``run_cli``: one ``jaxverify`` command in-process.
+for the LMI identity tests. ``run_cli``: one ``jaxverify`` command in-process. ``script_env``:
+the environment of an example run as a subprocess.
 
 ``lqr_weights``: a 2-4-4-1 tanh network with random hidden layers and the output layer fitted so
 that its linearisation at 0 is the discrete LQR gain of the linearised pendulum
 (``W3 W2 W1 = -K``, since ``tanh'(0) = 1``); near 0 the loop is then the LQR loop.
 """
+
+import os
+from pathlib import Path
 
 import numpy as np
 import scipy.linalg
@@ -82,3 +86,20 @@ def run_cli(capsys, command, *argv) -> tuple[int, str, str]:
     code = main([command, *argv])
     out = capsys.readouterr()
     return code, out.out, out.err
+
+
+def script_env() -> dict:
+    """The environment for a script of this repository run as a subprocess (an example): this
+    checkout first on ``PYTHONPATH``, and JAX's persistent compilation cache in the tests'
+    directory (conftest's ``JAXVERIFY_CACHE_DIR``), so that what one example or CLI test
+    compiled the next loads instead of compiling it again (the scripts' results do not
+    change: the cache holds XLA's executables of the same programs)."""
+    from jaxverify.cli import CACHE_ENV
+
+    root = str(Path(__file__).resolve().parent.parent)
+    path = [root] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+    if os.environ.get(CACHE_ENV):
+        env.update(JAX_COMPILATION_CACHE_DIR=os.environ[CACHE_ENV],
+                   JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    return env

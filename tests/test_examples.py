@@ -6,7 +6,6 @@ test reads every example's source: it may import the public API only."""
 import ast
 import importlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +14,7 @@ import numpy as np
 import pytest
 
 import jaxverify as jv
+from tests.helpers import script_env
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -32,14 +32,13 @@ FIGURES = {
 
 
 def _example(name: str, out: Path, scheme: str = "event_triggered") -> dict:
-    """``examples/NAME.py --quick --out OUT`` with the repository's package first on the path:
+    """``examples/NAME.py --quick --out OUT`` with the repository's package first on the path
+    and the tests' compilation cache (``script_env``):
     its ``result.json``. It must exit 0, write its figures, and hold a ``scheme`` certificate
     that passed its re-check and a validation that survived."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
     proc = subprocess.run([sys.executable, str(EXAMPLES / f"{name}.py"), "--quick", "--out",
                            str(out)], capture_output=True, text=True, timeout=TIMEOUT_S,
-                          cwd=ROOT, env=env)
+                          cwd=ROOT, env=script_env())
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
     for fig in FIGURES[name]:
         data = (out / fig).read_bytes()

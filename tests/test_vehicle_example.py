@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 import tomllib
@@ -18,6 +17,7 @@ import scipy.linalg
 
 import jaxverify as jv
 from jaxverify.cli import main
+from tests.helpers import script_env
 
 ROOT = Path(__file__).resolve().parents[1]
 SYSTEM = ROOT / "examples" / "vehicle_lateral.toml"
@@ -73,9 +73,9 @@ def test_system_file_matrices_are_the_sources_parameters():
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("vehicle")
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     proc = subprocess.run([sys.executable, str(EXAMPLE), "--quick", "--out", str(out)],
-                          capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+                          capture_output=True, text=True, env=script_env(), timeout=600,
+                          cwd=ROOT)
     return out, proc
 
 
