@@ -35,9 +35,10 @@ demo: $(VENV)/.installed-demo
 	    --samples 20000 --steps 2000 --grid 101 --json $(OUT)/validate_etc_sound.json \
 	    --plot $(OUT)/validate_etc_sound.png
 
-# pytest exits 5 when it collects no tests: that is a failure here.
+# pytest exits 5 when it collects no tests: that is a failure here. --durations: the 30 slowest
+# tests in the log (the suite is kept well under 30 minutes; they are what to trim first).
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -q; rc=$$?; \
+	$(BIN)/python -m pytest -q --durations=30; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests" >&2; exit 1; fi; exit $$rc
 
 clean:
