@@ -72,8 +72,7 @@ def _grid(grid: list[str], weights: Path, tmp: Path, executor: str) -> dict:
     per_point = [sum(line["certificate"]["timings"].get(k, 0.0) or 0.0
                      for k in ("build_s", "solve_s", "check_s")) for line in lines]
     return {"exit": code, "wall_s": wall, "points": len(lines), "per_point_s": per_point,
-            "lines": lines, "command": "jaxverify " + " ".join(argv[:1] + argv[3:-2]) +
-            f" --executor {executor}"}
+            "lines": lines, "command": "jaxverify " + " ".join(argv[:-2])}  # less --json
 
 
 def _mc(executor, samples: int, steps: int, weights: Path) -> dict:
