@@ -1,7 +1,7 @@
 """Local vs Ray executor on this machine, measured side by side in one run, and a projection to
 N machines from the measured inputs (README, "Beyond one machine (Ray)").
 
-    /work/venv_ray/bin/python benchmarks/distributed.py [--quick] [--samples 100000] [--steps 2000]
+    .venv/bin/python benchmarks/distributed.py [--quick] [--samples 100000] [--steps 2000]
 
 1. The paper's 9-point grid (``certify --profile paper --grid delta_rho=0.25,0.35,0.45 --grid
    delta_sigma=0.97,1,1.03``, the paper's network), ``--executor local`` then ``--executor
@@ -72,8 +72,7 @@ def _grid(grid: list[str], weights: Path, tmp: Path, executor: str) -> dict:
     per_point = [sum(line["certificate"]["timings"].get(k, 0.0) or 0.0
                      for k in ("build_s", "solve_s", "check_s")) for line in lines]
     return {"exit": code, "wall_s": wall, "points": len(lines), "per_point_s": per_point,
-            "lines": lines, "command": "jaxverify " + " ".join(argv[:1] + argv[3:-2]) +
-            f" --executor {executor}"}
+            "lines": lines, "command": "jaxverify " + " ".join(argv[:-2])}  # less --json
 
 
 def _mc(executor, samples: int, steps: int, weights: Path) -> dict:
