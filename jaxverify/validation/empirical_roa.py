@@ -205,6 +205,7 @@ def _grow(box, faces, cap) -> np.ndarray:
 class _GridSpec(NamedTuple):
     """What every chunk of grid points needs (sent once per :meth:`map`)."""
 
+    ell: Ellipsoid
     loop: object
     net: object
     trigger: object
@@ -216,14 +217,16 @@ class _GridSpec(NamedTuple):
 
 
 def _grid_chunk(spec: _GridSpec, pts: np.ndarray):
-    """One chunk of grid points ``(c, n)``: converged for every vartheta ``(c,)`` and, per
-    check, failed for some vartheta ``{name: (c,)}``. One task of the executor."""
+    """One chunk of grid points ``(c, n)``: converged for every vartheta ``(c,)``, inside the
+    ellipsoid ``(c,)`` and, per check, failed for some vartheta ``{name: (c,)}``. One task of
+    the executor."""
     summ = jax.tree.map(lambda a: np.asarray(a)[None] if spec.vts is None else np.asarray(a),
                         _summaries(spec.loop, spec.net, spec.trigger, pts, spec.steps, spec.vts,
                                    chunk_size=len(pts), progress=False,
                                    converge_tol=spec.converge_tol))
     flags = _chunk_flags(summ, **spec.flag_kw)
-    return summ.converged.all(axis=0), {k: flags[k][0].any(axis=0) for k in spec.checks}
+    return (summ.converged.all(axis=0), spec.ell.contains(pts),
+            {k: flags[k][0].any(axis=0) for k in spec.checks})
 
 
 def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: int,
@@ -297,7 +300,7 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
         phi is not None, pb is not None, u_max_assumed is not None, ub is not None, True)) if on)
 
     ex = LocalExecutor() if executor is None else executor
-    spec = _GridSpec(loop, net, trigger, steps, vts, converge_tol, flag_kw, checks)
+    spec = _GridSpec(ell, loop, net, trigger, steps, vts, converge_tol, flag_kw, checks)
 
     def simulate(bx, flat, what, line):
         """Converged and per-check failure flags of the grid points ``flat`` over ``bx``."""
@@ -313,19 +316,20 @@ def empirical_roa(loop, net, trigger, P1, *, grid: int = 201, box=None, steps: i
             sub = np.unravel_index(ids, (grid,) * n)
             return np.stack([axes[i][sub[i]] for i in range(n)], axis=-1)
 
-        conv, bad = [], {k: [] for k in checks}
+        conv, inside, bad = [], [], {k: [] for k in checks}
         results = ex.map(functools.partial(_grid_chunk, spec), map(points, range(n_chunks)))
         try:
-            for c, (conv_c, bad_c) in enumerate(results):
+            for c, (conv_c, inside_c, bad_c) in enumerate(results):
                 conv.append(conv_c)
+                inside.append(inside_c)
                 for k in checks:
                     bad[k].append(bad_c[k])
                 line.update(f"{what}chunk {c + 1}/{n_chunks}, {min(size, (c + 1) * c_len)}/"
                             f"{size} {kind} points")
         finally:
             results.close()  # stopped early (Ctrl-C): the chunks running elsewhere are cancelled
-        inside = np.concatenate([ell.contains(points(c)) for c in range(n_chunks)])
-        return axes, np.concatenate(conv), inside, {k: np.concatenate(v) for k, v in bad.items()}
+        return (axes, np.concatenate(conv), np.concatenate(inside),
+                {k: np.concatenate(v) for k, v in bad.items()})
 
     boxes = [box]
     line = progress_line(progress, "empirical_roa")
