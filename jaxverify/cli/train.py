@@ -115,7 +115,7 @@ SETTINGS = (
     ("mse_floor", float, 1e-4, None, "certified: the smallest MSE budget (RMS 0.01 in u)"),
     ("lam_infeasible", float, 10.0, None, "certified: weight of phase 1's t* when no "
                                           "certificate exists"),
-    ("learning_rate", float, 3e-3, 1e-2, "certified: Adam step size on the weights"),
+    ("learning_rate", float, 3e-3, 1e-3, "certified: Adam step size on the weights"),
     ("settings_learning_rate", float, 0.03, None, "certified: Adam step size on log eps1, "
                                                   "log eps2 and log delta_rho"),
     ("search_delta_rho", _flag, True, None, "certified: start from the delta_rho of the "

@@ -35,7 +35,11 @@ def test_quick_training_grows_the_certified_area(quick_run, capsys):
     imitation, trained = summary["rows"]
     assert imitation["status"] == "verified" and trained["status"] == "verified"
     assert trained["sound"] is True and trained["validation"] == "survived"
-    assert trained["area"] > imitation["area"]
+    # the trained weights are not the imitation's (an earlier quick config's steps all left the
+    # MSE budget, so the best step was the first and the two areas differed by 1e-6, the
+    # solver's noise), and the gain is well above that noise (about 5 % in 6 steps)
+    assert trained["rms_u_change_on_imitation_ellipse"] > 1e-3
+    assert trained["area"] > 1.02 * imitation["area"]
     assert len(_lines(out / "log.jsonl")) == QUICK_STEPS
     for name in ("dataset.npz", "dataset.json", "imitation/W1.csv", "weights/W1.csv",
                  "weights.npz", "certificate.json", "certificate_imitation.json",
