@@ -242,19 +242,31 @@ def _reasons(docs) -> list[str]:
             "others are:", ""] + lines + [""]
 
 
+def _empirical(roa: dict | None) -> str:
+    """The validation's empirical-RoA cell: ``valid area (certified / valid)``, or ``-``."""
+    if not roa or roa.get("valid_area") is None:
+        return "-"
+    ratio = roa.get("certified_to_empirical")
+    return f"{roa['valid_area']:.4g} ({'-' if ratio is None else format(ratio, '.3g')})"
+
+
 def _validation_section(docs) -> list[str]:
     lines = ["## 3. Validation of each certificate", "",
              "Monte-Carlo in the certified ellipse (20 % of the samples on its boundary), every "
              "vartheta of the certified range, xi(0) = 0, alpha(0) = 0 "
              "(`jaxverify.validation.validate_certificate`). *First failing premise*: the first "
              "failed check in the validation's order (diverged, not converged, x1 range, "
-             "pre-activation region, input limit, alpha < 0, grid, falsifier).", ""]
+             "pre-activation region, input limit, alpha < 0, grid, falsifier). *Empirical "
+             "RoA*: the area of the grid's states that converge with every premise kept along "
+             "the way (|x1| <= 0.73, first-layer pre-activations in the region, |u| inside the "
+             "modelled bound), and the certified area over it (- where the run had no grid).",
+             ""]
     rows = []
     for key in ("etc_paper", "etc_sound", "stc_paper", "stc_sound", "periodic_sound"):
         name = f"validate_{key}"
         r = _result(docs, name)
         if r is None:
-            rows.append((f"`{name}`", _missing(docs, name), "", "", "", "", "", ""))
+            rows.append((f"`{name}`", _missing(docs, name), "", "", "", "", "", "", ""))
             continue
         v = r["varthetas"]
         prem = ", ".join(f"{k} {c}" for k, c in r["premise_violations"].items() if c)
@@ -262,10 +274,12 @@ def _validation_section(docs) -> list[str]:
                      f"{r['samples']} x {len(v) if v else 1} = {r['runs']} runs, "
                      f"{r['steps']} steps", "survived" if r["survived"] else "FAILED",
                      r["first_failure"] or "-", prem or "none",
-                     f"{r['converged_fraction']:.4f}", _f(r["transmissions_mean"], ".1f")))
+                     f"{r['converged_fraction']:.4f}", _f(r["transmissions_mean"], ".1f"),
+                     _empirical(r.get("empirical_roa"))))
     lines += _table(["certificate", "sound", "samples", "verdict", "first failing premise",
                      "premise violations (runs)", "converged fraction",
-                     "transmissions per run"], rows)
+                     "transmissions per run", "empirical RoA: valid area (certified / valid)"],
+                    rows)
     for key in ("etc_paper", "etc_sound", "stc_paper", "stc_sound", "periodic_sound"):
         lines += _figure(docs, f"validate_{key}", f"Validation of {key.replace('_', ', ')}: "
                          "ellipse, sample trajectories, counterexample initial states")

@@ -75,6 +75,8 @@ def test_tables_hold_the_expected_rows(first_run):
     verdict = "survived" if val["survived"] else "FAILED"
     assert (f"| `validate_etc_paper` | False | 40 x {len(val['varthetas'])} = {val['runs']} "
             f"runs, 200 steps | {verdict} | {val['first_failure'] or '-'} |") in report
+    assert val["empirical_roa"] is None  # --quick has no grid: the empirical RoA cell is "-"
+    assert re.search(r"\| `validate_etc_paper` \|.* \| - \|\n", report), report
     assert "sound=False" in report and "validation: 40 samples x 200 steps" in report
     cert = _stage(out, "cert_etc_paper")["result"]
     assert cert["sound"] is False and cert["unsound_reasons"]
@@ -97,6 +99,22 @@ def test_rerun_reuses_finished_stages(first_run, tmp_path):
     assert re.search(r"\] validate_etc_paper: done in", stderr), stderr
     assert re.search(r"\] cert_etc_paper: reused", stderr), stderr
     assert _stage(out, "validate_etc_paper")["result"]["samples"] == 30
+
+
+def test_the_empirical_roa_of_a_validation_enters_its_row(first_run, tmp_path):
+    """The report's row shows the valid area and the certified / valid ratio that the stage
+    recorded (the full run's grid; --quick has none, so the stage file is given them here)."""
+    out = tmp_path / "out"
+    shutil.copytree(first_run[0], out)
+    path = out / "stages" / "validate_etc_paper.json"
+    doc = json.loads(path.read_text())
+    doc["result"]["empirical_roa"] = {"valid_area": 2.862644, "certified_to_empirical": 0.50278}
+    path.write_text(json.dumps(doc))
+    code, _, stderr = _reproduce(out, *TINY)
+    assert code == 0 and re.search(r"\] validate_etc_paper: reused", stderr), stderr
+    row = next(line for line in (out / "report.md").read_text().splitlines()
+               if line.startswith("| `validate_etc_paper` | False |"))  # the validation table
+    assert row.endswith("| 2.863 (0.503) |"), row
 
 
 def test_a_failed_stage_is_reported_and_the_others_run(first_run, tmp_path, monkeypatch):
