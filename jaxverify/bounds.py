@@ -465,13 +465,7 @@ def crown(net: Network, p_bar, domain: str = "polytope") -> tuple[Interval, ...]
         ibp_lo, ibp_hi = Wk @ c - jnp.abs(Wk) @ r, Wk @ c + jnp.abs(Wk) @ r
         bounds = []
         for sign in (1.0, -1.0):  # lower bound of sign * p_k
-            lam, off = sign * Wk, jnp.zeros(Wk.shape[0], dtype)
-            for j in range(k - 1, -1, -1):
-                s, b_lo, b_hi = relax[j]
-                off = off + jnp.maximum(lam, 0) @ b_lo + jnp.minimum(lam, 0) @ b_hi
-                lam = lam * s  # coefficients on p_{j+1}
-                if j > 0:
-                    lam = lam @ jnp.asarray(W[j], dtype)
+            lam, off = _backward(W, relax, sign * Wk, dtype)
             bounds.append(off - maximise(-lam))
         lower = jnp.maximum(bounds[0], ibp_lo)
         upper = jnp.minimum(-bounds[1], ibp_hi)
@@ -483,3 +477,47 @@ def crown(net: Network, p_bar, domain: str = "polytope") -> tuple[Interval, ...]
 
 crown_jit = jax.jit(crown, static_argnames="domain")
 """:func:`crown`, compiled once per network shape (it runs a bisection per neuron)."""
+
+
+def _backward(W, relax, lam, dtype):
+    """``lam @ m_k >= coef @ p_1 + off`` for the activations ``m_k`` feeding ``lam`` (the
+    rows of ``sign * W_{k+1}``), back through the layers' :func:`linear_relaxation`
+    ``relax``: each ``m_j`` is replaced by its lower (``lam > 0``) or upper (``lam < 0``)
+    line. Returns ``(coef, off)``."""
+    off = jnp.zeros(lam.shape[0], dtype)
+    for j in range(len(relax) - 1, -1, -1):
+        s, b_lo, b_hi = relax[j]
+        off = off + jnp.maximum(lam, 0) @ b_lo + jnp.minimum(lam, 0) @ b_hi
+        lam = lam * s  # coefficients on p_{j+1}
+        if j > 0:
+            lam = lam @ jnp.asarray(W[j], dtype)
+    return lam, off
+
+
+def output_linear_bounds(net: Network, p_bar) -> tuple[jax.Array, ...]:
+    """Lines that bound the network's output (before any saturation) on the region
+    ``|W_1 x| <= p_bar``: ``a_lower x + b_lower <= f(x) <= a_upper x + b_upper``.
+
+    The backward pass of :func:`crown` through the hidden layers' relaxations on the CROWN
+    intervals, kept as a function of ``x`` (``p_1 = W_1 x``) instead of maximised over the
+    region. Sound wherever ``|W_1 x| <= p_bar``.
+
+    Returns:
+        ``(a_lower, b_lower, a_upper, b_upper)``: ``(m, n)``, ``(m,)``, ``(m, n)``, ``(m,)``.
+    """
+    if net.has_bias:
+        raise SettingError("expected a bias-free network for output_linear_bounds, got "
+                           "non-zero biases")
+    W = net.weights
+    dtype = jnp.result_type(W[0], p_bar)
+    intervals = crown(net, p_bar)
+    act = get_activation(net.activation)
+    relax = [linear_relaxation(act, box) for box in intervals[:-1]]
+    W1, Wout = jnp.asarray(W[0], dtype), jnp.asarray(W[-1], dtype)
+    lam_lo, off_lo = _backward(W, relax, Wout, dtype)  # f >= lam_lo p_1 + off_lo
+    lam_hi, off_hi = _backward(W, relax, -Wout, dtype)  # -f >= lam_hi p_1 + off_hi
+    return lam_lo @ W1, off_lo, -(lam_hi @ W1), -off_hi
+
+
+output_linear_bounds_jit = jax.jit(output_linear_bounds)
+""":func:`output_linear_bounds`, compiled once per network shape."""

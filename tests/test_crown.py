@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from jaxverify.activations import ACTIVATIONS, get_activation
 from jaxverify.bounds import (
-    MAX_SUBSETS, Interval, crown, crown_jit, ibp, linear_relaxation, network_sectors, polytope_max,
+    MAX_SUBSETS, Interval, crown, crown_jit, ibp, linear_relaxation, network_sectors,
+    output_linear_bounds, output_linear_bounds_jit, polytope_max,
 )
 from jaxverify.certificates.problem import network_model, resolve_bounds
 from jaxverify.errors import SettingError
@@ -171,3 +172,31 @@ def test_bounds_default_and_paper_profile():
     plain = network_model(net, delta_rho=0.8, delta_sigma=None, profile="sound", bounds="ibp")
     assert sound.info["bounds"] == "crown" and plain.info["bounds"] == "ibp"
     assert np.all(np.asarray(sound.rho) >= np.asarray(plain.rho) - 1e-12)  # tighter sectors
+
+
+@NET_PROFILE
+@given(seed=st.integers(0, 2**32 - 1), name=st.sampled_from(ACTIVATION_NAMES),
+       shared=st.booleans())
+def test_output_lines_contain_sampled_outputs(seed, name, shared):
+    """a_lower x + b_lower <= f(x) <= a_upper x + b_upper at sampled points of the region
+    polytope (vertices included)."""
+    net, rng = random_net(seed, name)
+    W1 = np.asarray(net.weights[0])
+    p_bar = np.full(W1.shape[0], rng.uniform(0.2, 2.0)) if shared else rng.uniform(0.2, 2.0, W1.shape[0])
+    a_lo, b_lo, a_hi, b_hi = (np.asarray(t) for t in output_linear_bounds_jit(net, jnp.asarray(p_bar)))
+    x = polytope_points(rng, W1, p_bar)
+    f = np.asarray(preactivations(net, jnp.asarray(x))[-1])
+    assert np.all(f >= x @ a_lo.T + b_lo - SOUND_TOL)
+    assert np.all(f <= x @ a_hi.T + b_hi + SOUND_TOL)
+
+
+def test_output_lines_of_a_linear_first_layer_are_exact():
+    """One hidden layer of a network that acts linearly (tiny region): the lines are the
+    network's linearisation, offsets ~ 0."""
+    net, _ = random_net(4, "tanh", widths=(5,))
+    a_lo, b_lo, a_hi, b_hi = (np.asarray(t) for t in output_linear_bounds(net, 1e-6))
+    W = [np.asarray(w) for w in net.weights]
+    lin = W[1] @ W[0]
+    np.testing.assert_allclose(a_lo, lin, rtol=1e-6)
+    np.testing.assert_allclose(a_hi, lin, rtol=1e-6)
+    assert np.all(np.abs(b_lo) < 1e-9) and np.all(np.abs(b_hi) < 1e-9)

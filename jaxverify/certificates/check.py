@@ -160,6 +160,11 @@ def rebuild_problem(cert: Certificate, net, loop=None):
     for key in ("vartheta_min", "vartheta_max", "s_max"):
         if key in kwargs and isinstance(kwargs[key], float) and kwargs[key].is_integer():
             kwargs[key] = int(kwargs[key])
+    if st.get("saturation_mode") == "generalized":
+        if "saturation_b0" not in st:
+            raise JaxVerifyError("the certificate's saturation is 'generalized' but it lacks "
+                                 "settings['saturation_b0'], needed to rebuild its LMIs")
+        kwargs["saturation_b0"] = st["saturation_b0"]
     loop = loop_from_settings(st) if loop is None else loop
     # files written before bounds were a setting used IBP
     return BUILD[scheme](loop, net, profile=cert.profile, objective=st.get("objective", "trace"),

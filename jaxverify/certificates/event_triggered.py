@@ -10,14 +10,21 @@ LMIs that close the gap between the proof (V bounded at sampling instants only) 
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxverify._pytree import is_concrete
 from jaxverify.certificates.problem import (
     Problem, base_settings, check_common, check_real, check_vartheta, claim_of, default_options,
     setup, xi_ratio_lmis,
 )
 from jaxverify.certificates.objectives import solve_problem
+from jaxverify.certificates.saturation import (
+    B0_START, ROUNDS as SAT_ROUNDS, check_b0, generalized_sector_lmis, solve_rounds,
+)
 from jaxverify.certificates.theorem1 import Ma1, Theorem1Structure, decision_shapes
 from jaxverify.certificates.validity import GAP_INTERSAMPLE, validity_lmis
 from jaxverify.errors import SettingError
@@ -31,7 +38,7 @@ def build_event_triggered(
     loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
     mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
     sectors=None, weights_path=None,
-    bounds=None, xi_ratio=None,
+    bounds=None, xi_ratio=None, saturation_b0=None,
 ):
     """Assembles Theorem 1's SDP as a :class:`~jaxverify.certificates.problem.Problem`.
 
@@ -39,7 +46,9 @@ def build_event_triggered(
     (sound; (ma1) is affine in vartheta, so both ends give the whole range, DESIGN item 3) or
     at ``vartheta_max`` only (paper); ``region_j`` with ``p_bar_j = delta_rho``; ``range`` (and,
     sound profile, ``range[step=i]`` for the held steps between sampling instants, see
-    :mod:`jaxverify.certificates.problem`). Arguments: see :func:`certify_event_triggered`.
+    :mod:`jaxverify.certificates.problem`); with ``saturation="generalized"``, (gs3) linearised
+    at ``saturation_b0`` (default :data:`~jaxverify.certificates.saturation.B0_START`).
+    Arguments: see :func:`certify_event_triggered`.
     """
     options = default_options(options)
     dr, ds = check_common(delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
@@ -58,6 +67,8 @@ def build_event_triggered(
     su = setup(loop, net, Theorem1Structure, delta_rho=dr, delta_sigma=ds, profile=profile,
                    saturation=saturation, sectors=sectors, bounds=bounds)
     struct, model, weights, rho, sigma = su.struct, su.model, su.weights, su.rho, su.sigma
+    generalized = saturation == "generalized" and model.saturation == "modelled"
+    struct = dataclasses.replace(struct, generalized_saturation=generalized)
     reasons = list(su.reasons)
     varthetas = (vt_l, vt_u) if profile == "sound" else (vt_u,)
     varthetas = tuple(dict.fromkeys(varthetas))
@@ -71,6 +82,12 @@ def build_event_triggered(
                 (loop, weights, jnp.asarray(rho), jnp.asarray(sigma), e1, e2, float(vt)))
             for vt in varthetas for i in (1, 2)]
     lmis += xi_ratio_lmis(xi_ratio)
+    gs_info = {}
+    if generalized:
+        b0 = check_b0(B0_START if saturation_b0 is None else saturation_b0, struct.m)
+        gs, gs_info = generalized_sector_lmis(struct, net, model, b0)
+        lmis += gs
+        gs_info["saturation_b0"] = np.asarray(b0).tolist() if is_concrete(b0) else None
     steps = vt_u if profile == "sound" else 1
     valid, valid_reasons, valid_info = validity_lmis(struct, loop, model, steps=steps)
     if profile == "paper" and vt_u > 1:
@@ -82,9 +99,11 @@ def build_event_triggered(
     # alpha_update: the trigger rule the proof covers; alpha >= 0 (Remark 1) needs the
     # post-reset beta in (as3) (DESIGN item 8)
     settings.update(vartheta_min=vt_l, vartheta_max=vt_u, varthetas_imposed=list(varthetas),
-                    eps1=e1, eps2=e2, mu=mu_, g=g_, saturation_mode=saturation,
+                    eps1=e1, eps2=e2, mu=mu_, g=g_,
+                    saturation_mode="model" if saturation == "generalized" and not generalized
+                    else saturation,  # generalized without a u_max: nothing to saturate
                     r9_r10="corrected" if profile == "sound" else "printed", xi_ratio=xi_ratio,
-                    alpha_update="reset", **valid_info)
+                    alpha_update="reset", **valid_info, **gs_info)
     spec = spec_from_shapes(decision_shapes(struct))
     return Problem("event_triggered", profile, spec, tuple(lmis + valid), int(loop.n), settings,
                    tuple(reasons), claim_of("event_triggered", settings, tuple(reasons)))
@@ -94,7 +113,7 @@ def certify_event_triggered(
     loop, net, *, delta_rho, delta_sigma=None, vartheta_min=1, vartheta_max=5, eps1, eps2,
     mu=0.05, g=500.0, profile="sound", objective="trace", options=None, saturation="model",
     sectors=None, weights_path=None,
-    bounds=None, xi_ratio=None,
+    bounds=None, xi_ratio=None, saturation_b0=None, saturation_rounds=SAT_ROUNDS,
 ):
     """Theorem 1: an ellipsoidal inner approximation of the RoA and the trigger matrices Xi_1, Xi_2.
 
@@ -116,8 +135,14 @@ def certify_event_triggered(
         objective: ``"trace"`` or ``"logdet"``.
         options: :class:`~jaxverify.sdp.solve.SolverOptions` (default
             ``SolverOptions()``).
-        saturation: ``"model"`` (sound profile: ``sat`` as one more sector-bounded layer) or
-            ``"ignore"`` (listed as a reason).
+        saturation: ``"model"`` (sound profile: ``sat`` as one more sector-bounded layer),
+            ``"generalized"`` (sound profile: the generalized sector condition,
+            :mod:`jaxverify.certificates.saturation`, solved in rounds) or ``"ignore"``
+            (listed as a reason).
+        saturation_b0, saturation_rounds: ``"generalized"`` only: the first round's
+            linearisation point (default: :data:`~jaxverify.certificates.saturation.B0_STARTS`
+            in turn) and the most rounds
+            (:func:`~jaxverify.certificates.saturation.solve_rounds`).
         sectors: ``(rho, sigma)`` overriding the computed sectors (e.g. negative controls).
         bounds: ``"ibp"``, ``"crown"`` (sound profile) or None (``"crown"`` for the sound
             profile, ``"ibp"`` for the paper's): how the pre-activation intervals behind the
@@ -136,10 +161,17 @@ def certify_event_triggered(
         SettingError, UnsoundSettingError, SolverError, ShapeError: on bad settings.
     """
     options = default_options(options)
-    with jax.enable_x64(True):
+
+    def solve_at(b0):
         problem = build_event_triggered(
             loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, vartheta_min=vartheta_min,
             vartheta_max=vartheta_max, eps1=eps1, eps2=eps2, mu=mu, g=g, profile=profile,
             objective=objective, options=options, saturation=saturation, sectors=sectors,
-            bounds=bounds, weights_path=weights_path, xi_ratio=xi_ratio)
+            bounds=bounds, weights_path=weights_path, xi_ratio=xi_ratio, saturation_b0=b0)
         return solve_problem(problem, objective, options)
+
+    with jax.enable_x64(True):
+        if saturation != "generalized" or net.u_max is None:
+            return solve_at(saturation_b0)
+        return solve_rounds(solve_at, float(net.u_max), saturation_b0,
+                            rounds=saturation_rounds)

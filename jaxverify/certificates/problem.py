@@ -32,7 +32,10 @@ from jaxverify.sdp.solve import SolverOptions, require_solvers
 from jaxverify.sdp.variables import VariableSpec
 
 OBJECTIVES = ("trace", "logdet")
-SATURATION_MODES = ("model", "ignore")
+SATURATION_MODES = ("model", "generalized", "ignore")
+"""How the sound profile treats ``net.u_max``: its local sector (one more layer), the
+generalized sector condition (:mod:`jaxverify.certificates.saturation`), or not at all (a
+reason)."""
 
 
 def default_options(options: SolverOptions | None) -> SolverOptions:
@@ -108,8 +111,10 @@ def check_vartheta(name: str, value: Any) -> int:
 
 
 def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: str,
-                 saturation: str, options: Any) -> tuple[float, float | None]:
+                 saturation: str, options: Any,
+                 scheme: str = "event_triggered") -> tuple[float, float | None]:
     """Checks the settings every scheme has; returns ``(delta_rho, delta_sigma)`` as floats.
+    ``saturation="generalized"`` is built for ``scheme="event_triggered"`` only.
 
     Raises:
         SettingError: On a bad profile, objective, saturation mode, delta_rho or delta_sigma.
@@ -121,6 +126,14 @@ def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: s
         raise SettingError(f"expected objective in {OBJECTIVES}, got {objective!r}")
     if saturation not in SATURATION_MODES:
         raise SettingError(f"expected saturation in {SATURATION_MODES}, got {saturation!r}")
+    if saturation == "generalized" and scheme != "event_triggered":
+        raise SettingError(f"expected saturation 'model' or 'ignore' for the {scheme} "
+                           f"certificate, got 'generalized' (built for the event-triggered "
+                           f"certificate, Theorem 1, only)")
+    if saturation == "generalized" and profile != "sound":
+        raise SettingError(f"expected saturation='generalized' with profile='sound' (the paper "
+                           f"profile ignores the saturation, as the paper's code), got "
+                           f"profile={profile!r}")
     dr = check_radii(delta_rho)
     ds = None if delta_sigma is None else check_real("delta_sigma", delta_sigma, lo=0.0,
                                                      strict_lo=True)
@@ -240,10 +253,12 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
         rho, sigma = rho_h, sigma_h
         if net.u_max is None:
             mode = "none"
-        elif saturation == "model":
+        elif saturation in ("model", "generalized"):
             mode = "modelled"
             weights = weights + (jnp.eye(net.m, dtype=dtype),)
-            rho = jnp.concatenate([rho, ns.output_rho.astype(dtype)])
+            # generalized: sat's global sector [0, 1]; (gs1) adds the rest
+            out_rho = ns.output_rho if saturation == "model" else jnp.zeros(net.m)
+            rho = jnp.concatenate([rho, out_rho.astype(dtype)])
             sigma = jnp.concatenate([sigma, ns.output_sigma.astype(dtype)])
         else:
             mode = "ignored"
@@ -409,6 +424,8 @@ def claim_of(scheme: str, settings: Mapping[str, Any], reasons: tuple[str, ...])
                                         f"(unsound_reasons)."))
     relied = ("phi", "delta_rho", "preactivation_intervals", "rho", "sigma", "output_bound",
               "u_bound", "saturation", "intersample_steps", "omega_bound", "range_bounds", "iqc")
+    if settings.get("saturation_mode") == "generalized":  # (gs3) rests on these too
+        relied += ("saturation_mode", "saturation_b0", "output_lines")
     return {
         "statement": statement, "set": "x^T P1 x <= 1", "initial_state": initial,
         "sampling": {k: settings.get(k) for k in _SAMPLING_KEYS[scheme]},

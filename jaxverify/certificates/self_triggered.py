@@ -99,7 +99,8 @@ def build_self_triggered(
     """
     options = default_options(options)
     dr, ds = check_common(delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
-                              objective=objective, saturation=saturation, options=options)
+                              objective=objective, saturation=saturation, options=options,
+                              scheme="self_triggered")
     s_bar = check_vartheta("s_max", s_max)
     e1 = check_real("eps1", eps1, lo=0.0, hi=1.0)
     e2 = check_real("eps2", eps2, lo=0.0, hi=1.0)

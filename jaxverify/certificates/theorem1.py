@@ -19,7 +19,9 @@ held state ``x(k_q)``.
 
 Decision variables (:func:`decision_shapes`): ``P`` (z x z), ``T1, T2`` (n x n), ``R``
 (4n x 4n, full), ``N1, N2`` (nbar x 2n, full), ``gamma`` (a,) >= 0, ``Xi1, Xi2`` (n x n),
-``lam`` (one per IQC block) >= 0, the IQC multiplier being ``blockdiag(lam_b M_b)``.
+``lam`` (one per IQC block) >= 0, the IQC multiplier being ``blockdiag(lam_b M_b)``; with
+``saturation="generalized"`` also ``sat_a`` (m,) >= 0 and ``sat_G`` (m x n) of (gs1)
+(:mod:`jaxverify.certificates.saturation`).
 
 Differences from the paper (see :func:`theorem1_blocks` and the tests):
 
@@ -41,6 +43,7 @@ import functools
 import jax.numpy as jnp
 import numpy as np
 
+from jaxverify.certificates.saturation import generalized_sector_term
 from jaxverify.certificates.structure import (
     LoopStructure, check_lmi_settings, check_profile, iqc_multiplier, m_dnn, sym,
 )
@@ -59,6 +62,11 @@ class Theorem1Structure(LoopStructure):
 
     ZETA = ZETA_BLOCKS
     SCHUR_N = 2  # each (ma1) matrix is nbar + 2n square
+
+    generalized_saturation: bool = False
+    """The saturation (the last ``m`` modelled neurons) also has the generalized sector
+    condition (gs1) (:mod:`jaxverify.certificates.saturation`), with variables ``sat_a``,
+    ``sat_G``."""
 
     nbar = property(lambda self: self.zeta_size, doc="``nbar = z + a + w + 5n``, zeta's size.")
 
@@ -130,12 +138,15 @@ def q_matrix(struct: Theorem1Structure, Xi1, Xi2, eps1, eps2):
 def decision_shapes(struct: Theorem1Structure) -> dict:
     """Theorem 1's decision variables, ``name -> (shape, kind)`` (:data:`~jaxverify.sdp.variables.Shapes`)."""
     s = struct
-    return {
+    shapes = {
         "P": ((s.z, s.z), "pd"), "gamma": ((s.a,), "nonneg"), "lam": ((len(s.blocks),), "nonneg"),
         "T1": ((s.n, s.n), "pd"), "T2": ((s.n, s.n), "pd"), "R": ((4 * s.n, 4 * s.n), "full"),
         "N1": ((s.nbar, 2 * s.n), "full"), "N2": ((s.nbar, 2 * s.n), "full"),
         "Xi1": ((s.n, s.n), "pd"), "Xi2": ((s.n, s.n), "pd"),
     }
+    if s.generalized_saturation:
+        shapes.update(sat_a=((s.m,), "nonneg"), sat_G=((s.m, s.n), "full"))
+    return shapes
 
 
 def theorem1_parts(d, struct, loop, net_weights, rho, sigma, eps1, eps2, *, profile="sound") -> dict:
@@ -158,6 +169,9 @@ def theorem1_parts(d, struct, loop, net_weights, rho, sigma, eps1, eps2, *, prof
         - L1.T @ P @ L1
         + Q
     )
+    if struct.generalized_saturation:  # (gs1)
+        g = take(d, decision_shapes(struct), ("sat_a", "sat_G"))
+        G = G + generalized_sector_term(struct, G3, g["sat_a"], g["sat_G"], struct.L8)
     amalg1 = G1.T @ T2 @ G1 + sym(b["R3"].T @ R @ b["R7"])  # amalg_1
     amalg2 = G1.T @ T1 @ G1 + sym(b["R8"].T @ R @ b["R4"])  # amalg_2
     return {"G": G, "amalg1": amalg1, "amalg2": amalg2}

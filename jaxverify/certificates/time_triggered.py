@@ -88,7 +88,8 @@ def build_time_triggered(
     """Assembles the baseline SDP (arguments: :func:`certify_time_triggered`)."""
     options = default_options(options)
     dr, ds = check_common(delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
-                              objective=objective, saturation=saturation, options=options)
+                              objective=objective, saturation=saturation, options=options,
+                              scheme="time_triggered")
     su = setup(loop, net, LoopStructure, delta_rho=dr, delta_sigma=ds, profile=profile,
                    saturation=saturation, sectors=sectors, bounds=bounds)
     struct = su.struct

@@ -43,6 +43,7 @@ from jaxverify.cli._output import (
     interrupted,
     write_json_atomic,
 )
+from jaxverify.certificates.saturation import MAX_ROUNDS as SAT_MAX_ROUNDS, ROUNDS as SAT_ROUNDS
 from jaxverify.errors import JaxVerifyError
 
 GRID_NAMES = ("delta_rho", "delta_sigma", "vartheta_min", "vartheta_max", "eps1", "eps2",
@@ -109,9 +110,16 @@ def add_parser(sub) -> None:
                         "largest verified ellipse is reported")
     p.add_argument("--radii-rounds", type=int, default=2,
                    help=f"re-solves of --region-radii per-neuron (an integer in [1, {MAX_RADII_ROUNDS}])")
-    p.add_argument("--saturation", choices=("model", "ignore"), default="model",
-                   help="sound profile: model the saturation as one more sector-bounded layer, or "
-                        "ignore it (recorded as unsound)")
+    p.add_argument("--saturation", choices=("model", "generalized", "ignore"), default="model",
+                   help="sound profile: model the saturation as one more sector-bounded layer "
+                        "(its local sector on the region), by the generalized sector condition "
+                        "(--scheme etc only: the weakest controller the proof allows for is a "
+                        "linear one it chooses, solved in rounds; larger ellipses at larger "
+                        "--delta-rho), or ignore it (recorded as unsound)")
+    p.add_argument("--saturation-rounds", type=int, default=SAT_ROUNDS,
+                   help=f"--saturation generalized: the most solves (rounds of the "
+                        f"convex-concave procedure; an integer in [1, {SAT_MAX_ROUNDS}]); it "
+                        f"stops earlier once a round gains less than 0.1 %% of the objective")
     p.add_argument("--solver", default="IPM",
                    help="IPM (built in, default) or a cvxpy solver name (CLARABEL, SCS, ...)")
     p.add_argument("--fallback", default="none",
@@ -173,6 +181,12 @@ def _check_settings(args) -> None:
     check_number("--vartheta-max", args.vartheta_max, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--delta-rho", args.delta_rho, lo=0, lo_open=True)
     check_number("--radii-rounds", args.radii_rounds, lo=1, hi=MAX_RADII_ROUNDS, integer=True)
+    check_number("--saturation-rounds", args.saturation_rounds, lo=1, hi=SAT_MAX_ROUNDS,
+                 integer=True)
+    if args.saturation == "generalized" and (args.scheme != "etc" or args.profile != "sound"):
+        raise CLIError("--saturation", f"expected generalized with --scheme etc --profile sound "
+                                       f"(Theorem 1), got --scheme {args.scheme} --profile "
+                                       f"{args.profile}")
     if args.bounds == "crown" and args.profile == "paper":
         raise CLIError("--bounds", "expected ibp with --profile paper (the paper's IBP), got crown")
     for flag, value in (("--delta-sigma", args.delta_sigma), ("--xi-ratio", args.xi_ratio)):
@@ -390,7 +404,9 @@ def _run(args, sink: JsonLinesSink | None) -> int:
             "vartheta_min": args.vartheta_min, "vartheta_max": args.vartheta_max,
             "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
             "profile": args.profile, "objective": args.objective, "options": options,
-            "saturation": args.saturation, "xi_ratio": args.xi_ratio, "bounds": args.bounds}
+            "saturation": args.saturation, "xi_ratio": args.xi_ratio, "bounds": args.bounds,
+            **({"saturation_rounds": args.saturation_rounds}
+               if args.saturation == "generalized" else {})}
     with jax.enable_x64(True):
         net, weights_path = load_network(args.weights, u_max)
         try:

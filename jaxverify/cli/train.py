@@ -128,6 +128,9 @@ SETTINGS = (
     ("delta_rho", float, 0.1, None, "certificate: first-layer pre-activation radius"),
     ("bounds", str, "crown", None, "certificate: pre-activation intervals by crown (over the "
                                    "region polytope) or ibp"),
+    ("saturation", str, "model", None, "certificate: the saturation by its local sector "
+                                       "(model) or by the generalized sector condition "
+                                       "(generalized: larger regions, solved in rounds)"),
     ("vartheta_min", int, 1, None, "certificate: smallest check interval"),
     ("vartheta_max", int, 5, None, "certificate: largest check interval"),
     ("eps1", float, 0.003, None, "certificate: trigger eps1 (initial value when trained)"),
@@ -285,6 +288,9 @@ def _check(cfg: dict) -> None:
                                          f"{cfg['region_radii']!r}")
     if cfg["bounds"] not in ("crown", "ibp"):
         raise CLIError("--bounds", f"expected crown or ibp, got {cfg['bounds']!r}")
+    if cfg["saturation"] not in ("model", "generalized"):
+        raise CLIError("--saturation", f"expected model or generalized, got "
+                                       f"{cfg['saturation']!r}")
     if cfg["term"] not in ("logdet", "trace"):
         raise CLIError("--term", f"expected logdet or trace, got {cfg['term']!r}")
     if cfg["activation"] not in ACTIVATIONS:
@@ -337,7 +343,7 @@ def _cert_settings(cfg: dict):
                                vartheta_max=cfg["vartheta_max"], eps1=cfg["eps1"],
                                eps2=cfg["eps2"], mu=cfg["mu"], g=cfg["g"],
                                xi_ratio=cfg["xi_ratio"], bounds=cfg["bounds"],
-                               system=cfg["system"])
+                               system=cfg["system"], saturation=cfg["saturation"])
 
 
 def _loop(cfg: dict, x64: bool = True):

@@ -41,6 +41,7 @@ import optax
 from jaxverify.certificates.event_triggered import build_event_triggered
 from jaxverify.certificates.objectives import minimise_weighted_trace
 from jaxverify.certificates.problem import check_real
+from jaxverify.certificates.saturation import B0_START, next_b0 as saturation_b0
 from jaxverify.errors import SettingError, SolverError
 from jaxverify.network import Network, network_from_weights
 from jaxverify.sdp.solve import SolverOptions
@@ -50,6 +51,7 @@ from jaxverify.training.sensitivity import gradient_function, phase1, sensitivit
 
 TERMS = ("logdet", "trace")
 REGION_RADII = ("shared", "per-neuron")
+SATURATIONS = ("model", "generalized")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +72,13 @@ class CertificateSettings:
         with_sector: stack the pointwise sector IQC on the off-by-one IQC.
         bounds: ``"crown"`` (the sound default) or ``"ibp"``: the pre-activation intervals
             behind the local sectors (:func:`~jaxverify.certificates.problem.network_model`).
+        saturation: ``"model"`` (the local sector of ``sat``) or ``"generalized"`` (the
+            generalized sector condition, :mod:`jaxverify.certificates.saturation`; training
+            carries its linearisation point ``b0`` from step to step, as the convex-concave
+            procedure's rounds).
+        saturation_b0: ``"generalized"``: the first step's linearisation point (None:
+            :data:`~jaxverify.certificates.saturation.B0_START`; the delta_rho search sets the
+            one of its largest certificate). Never used by the final certificate.
     """
 
     delta_rho: float | tuple[float, ...] = 0.1
@@ -84,6 +93,12 @@ class CertificateSettings:
     with_sector: bool = True
     bounds: str = "crown"
     system: str = "pendulum"
+    saturation: str = "model"
+    saturation_b0: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.saturation not in SATURATIONS:
+            raise SettingError(f"expected saturation in {SATURATIONS}, got {self.saturation!r}")
 
     def loop(self) -> Loop:
         """The system's loop with its sound IQCs (the pendulum's: off-by-one)."""
@@ -92,15 +107,17 @@ class CertificateSettings:
         return load_system(self.system).loop("sound", self.with_sector)
 
     def build(self, loop: Loop, net: Network, eps1: Any = None, eps2: Any = None,
-              delta_rho: Any = None):
+              delta_rho: Any = None, saturation_b0: Any = None):
         """The sound event-triggered :class:`~jaxverify.certificates.problem.Problem` (traceable
-        in the weights of ``net`` and in ``eps1, eps2, delta_rho``; None: this setting's)."""
+        in the weights of ``net`` and in ``eps1, eps2, delta_rho, saturation_b0``; None: this
+        setting's)."""
         return build_event_triggered(
             loop, net, delta_rho=self.delta_rho if delta_rho is None else delta_rho,
             vartheta_min=self.vartheta_min,
             vartheta_max=self.vartheta_max, eps1=self.eps1 if eps1 is None else eps1,
             eps2=self.eps2 if eps2 is None else eps2, mu=self.mu, g=self.g, profile="sound",
-            xi_ratio=self.xi_ratio, bounds=self.bounds)
+            xi_ratio=self.xi_ratio, bounds=self.bounds, saturation=self.saturation,
+            saturation_b0=saturation_b0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +185,9 @@ class TrainState(NamedTuple):
     Attributes:
         step: outer steps done.
         theta: ``{"weights": [W_1, ...], "log_eps": (2,), "log_delta_rho": () or (a_1,)}``
-            (float64).
+            (float64), and ``"sat_b0": (m,)`` with ``saturation="generalized"``: the
+            linearisation point of (gs3), set after every verified step to the solution's ``b``
+            (:func:`~jaxverify.certificates.saturation.next_b0`), never by the gradient.
         opt_state: Adam's state.
         lr_scale: the learning rate's factor (halved after each SDP failure).
         p1_weight: ``W`` of the tangent ``trace(W P_1)`` (the last certified ``P_1^-1``).
@@ -200,6 +219,9 @@ def initial_state(net: Network, cert: CertificateSettings,
                  "log_eps": jnp.log(jnp.asarray([cert.eps1, cert.eps2], jnp.float64)),
                  "log_delta_rho": jnp.log(_radii(cert.delta_rho, net.widths[0],
                                                  settings.region_radii))}
+        if cert.saturation == "generalized":
+            start = B0_START if cert.saturation_b0 is None else cert.saturation_b0
+            theta["sat_b0"] = jnp.broadcast_to(jnp.asarray(start, jnp.float64), (net.m,))
         opt_state = optax.scale_by_adam().init(theta)
     n = net.n
     return TrainState(0, theta, opt_state, 1.0, np.eye(n), theta, 0, 0, 1.0, math.nan)
@@ -288,7 +310,7 @@ def certified_training(
         rho = jnp.exp(theta["log_delta_rho"]) if settings.train_delta_rho else None
         trial = network_from_weights(theta["weights"], activation=net.activation,
                                      u_max=net.u_max)
-        return cert.build(loop, trial, eps[0], eps[1], rho)
+        return cert.build(loop, trial, eps[0], eps[1], rho, theta.get("sat_b0"))
 
     grad_objective = gradient_function(build)
     grad_phase1 = gradient_function(build, phase="phase1")
@@ -315,7 +337,7 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     solves = state.solves + 1 + len(result.solver.get("backoff", [])[1:])
     record = {"step": state.step + 1, "status": result.status.value}
     t1 = time.perf_counter()
-    sens, scale = None, settings.lam
+    sens, scale, next_b0 = None, settings.lam, None
     if result.verified and result.duals:
         sens = sensitivity(result, grad_objective, concrete, "objective")
         P1 = np.asarray(result.variables["P"], np.float64)[:problem.n, :problem.n]
@@ -325,6 +347,10 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
         # the tangent's value is trace(W P1); its gradient is that of log det P1 at W = P1^-1
         inv = np.linalg.inv(P1)
         next_weight, certified = 0.5 * (inv + inv.T), theta
+        if "sat_b0" in theta:  # the next round of the convex-concave procedure
+            next_b0 = jnp.asarray(saturation_b0(result.variables, problem.settings,
+                                                float(problem.settings["u_max"])))
+            record["sat_b0"] = np.asarray(next_b0).tolist()
     else:
         relaxed = phase1(problem, options)
         solves += 1
@@ -359,15 +385,18 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     grads = jax.tree_util.tree_map(lambda a, b: factor * a + scale * jnp.asarray(b), mse_grads,
                                    sens.grad)
     for key, trained in (("log_eps", settings.train_eps),
-                         ("log_delta_rho", settings.train_delta_rho)):
-        if not trained:
+                         ("log_delta_rho", settings.train_delta_rho), ("sat_b0", False)):
+        if not trained and key in theta:
             grads = {**grads, key: jnp.zeros_like(theta[key])}
     updates, opt_state = optimizer.update(grads, state.opt_state, theta)
     rates = {"weights": [settings.learning_rate] * len(theta["weights"]),
              "log_eps": settings.settings_learning_rate,
-             "log_delta_rho": settings.settings_learning_rate}
+             "log_delta_rho": settings.settings_learning_rate,
+             **({"sat_b0": 0.0} if "sat_b0" in theta else {})}
     theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
                                    rates)
+    if next_b0 is not None:
+        theta = {**theta, "sat_b0": next_b0}
     at = trained_settings(state.theta, cert, settings)
     record.update(mse=mse_value, mse_weight=weight, term=float(term),
                   loss=factor * mse_value + scale * term,

@@ -44,7 +44,8 @@ def certify(net: Network, cert: CertificateSettings, *, objective: str = "logdet
             cert.loop(), net, delta_rho=cert.delta_rho, vartheta_min=cert.vartheta_min,
             vartheta_max=cert.vartheta_max, eps1=cert.eps1, eps2=cert.eps2, mu=cert.mu,
             g=cert.g, profile="sound", objective=objective, options=options,
-            xi_ratio=cert.xi_ratio, bounds=cert.bounds, weights_path=weights_path)
+            xi_ratio=cert.xi_ratio, bounds=cert.bounds, saturation=cert.saturation,
+            weights_path=weights_path)
 
 
 def search_delta_rho(net: Network, cert: CertificateSettings, *, lo: float = 0.01,
@@ -61,7 +62,10 @@ def search_delta_rho(net: Network, cert: CertificateSettings, *, lo: float = 0.0
                           options=options), lo, hi, tol=tol, max_evals=max_evals)
     if search.best is None:
         return cert, search
-    return dataclasses.replace(cert, delta_rho=float(search.best.settings["delta_rho"])), search
+    b0 = search.best.settings.get("saturation_b0")  # "generalized": where its rounds ended
+    return dataclasses.replace(cert, delta_rho=float(search.best.settings["delta_rho"]),
+                               saturation_b0=None if b0 is None else (b0[0] if len(b0) == 1
+                                                                      else tuple(b0))), search
 
 
 def transmissions(cert: Certificate, net: Network, *, key, states: int = 64,

@@ -228,6 +228,9 @@ def _setup(cert, loop, net, sectors):
     st = cert.settings
     if cert.scheme != "event_triggered":
         raise SettingError(f"expected an event_triggered certificate, got {cert.scheme!r}")
+    if st.get("saturation_mode") == "generalized":
+        raise SettingError("expected a certificate with saturation 'model' or 'ignore', got "
+                           "'generalized': its proof trace (the (gs1) term) is not built")
     if missing := [v for v in VARIABLES if v not in cert.variables]:
         raise SettingError(f"expected the certificate's variables, missing {missing}")
     if st.get("sectors") == "caller" and sectors is None:

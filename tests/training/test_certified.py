@@ -94,3 +94,20 @@ def test_per_neuron_radii_are_trained_each():
     assert all(r["status"] == "verified" for r in records)
     with pytest.raises(SettingError, match="region_radii"):
         CertifiedSettings(region_radii="each")
+
+
+def test_generalized_saturation_carries_its_linearisation_point():
+    """saturation='generalized' where the local sector has no certificate (delta_rho 1): every
+    step verifies, b0 moves to each solution's b (never by the gradient), and the area grows."""
+    cert = dataclasses.replace(CERT, delta_rho=1.0, saturation="generalized")
+    net, mse = _setup()
+    records = []
+    settings = CertifiedSettings(steps=4, lam=0.05, learning_rate=1e-2, train_delta_rho=False)
+    state = certified_training(net, mse, cert, settings, on_step=lambda s, r: records.append(r))
+    assert all(r["status"] == "verified" and r["phase"] == "objective" for r in records)
+    b0s = [r["sat_b0"][0] for r in records]
+    assert float(state.theta["sat_b0"][0]) == pytest.approx(b0s[-1], rel=1e-12)
+    assert len(set(b0s)) == len(b0s)  # a new point after every step
+    assert records[-1]["area"] > records[0]["area"]
+    with pytest.raises(SettingError, match="saturation"):
+        CertificateSettings(saturation="loose")

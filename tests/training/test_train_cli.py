@@ -88,6 +88,7 @@ def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, m
 @pytest.mark.parametrize("argv, config, flag", [
     (["--lam", "-1"], None, "--lam"),
     (["--bounds", "alpha"], None, "--bounds"),
+    (["--saturation", "ignore"], None, "--saturation"),
     (["--widths", "8,0"], None, "--widths"),
     (["--eps1", "2"], None, "--eps1"),
     (["--stage", "final"], None, "--stage"),

@@ -1,0 +1,199 @@
+"""The generalized sector condition of the input saturation (``saturation="generalized"``).
+
+The local sector of ``sat`` (DESIGN item 5) needs ``|v| <= u_bar`` for the network's output
+``v`` on the whole region, and gives ``sat(v) / v in [u_max / u_bar, 1]``: the larger the region,
+the weaker the controller the proof must allow for. The generalized sector condition of
+Gomes da Silva and Tarbouriech (IEEE TAC 50(1), 2005, "Antiwindup design with guaranteed
+regions of stability: an LMI-based approach", Lemma 1; also Tarbouriech et al., *Stability and
+Stabilization of Linear Systems with Saturating Actuators*, Springer 2011, Lemma 1.6) lets the
+weakest controller be any linear one instead. For the dead zone ``psi(v) = v - sat(v)`` and any
+``w``,
+
+    |v - w| <= u_max   implies   psi(v) (psi(v) - w) <= 0
+
+(``|v| <= u_max``: ``psi = 0``; ``v > u_max``: ``psi = v - u_max > 0`` and ``psi - w <= 0``;
+``v < -u_max`` likewise). With ``w = (1 - alpha) v + G x(k_q)`` for each input channel, ``tau >= 0``
+the multiplier of the channel's sector in (dnnqc) and the variables ``sat_a = tau alpha``,
+``sat_G = tau G``, the quadratic constraint
+
+    2 (v - u) (tau u - sat_a v + sat_G x(k_q)) >= 0                     (gs1)
+
+holds (``u = sat(v)``, ``v - u = psi``) wherever
+
+    |sat_a v - sat_G x(k_q)| <= tau u_max.                              (gs2)
+
+(gs1) is affine in the variables (:func:`generalized_sector_term`, added to (ma1) with the sector
+``[0, 1]`` of ``sat``, which holds globally). ``sat_a = tau u_max / u_bar``, ``sat_G = 0`` is the
+local sector; ``sat_a = 0`` leaves the proof with the linear controller ``u = -G x(k_q)`` as the
+weakest. (gs2) must hold at every held state, which lies in the ellipsoid ``eta^T P eta <= 1``
+and in the region ``|W_1 x| <= p_bar`` (the region LMIs). On the region,
+``a_lower x + b_lower <= v <= a_upper x + b_upper`` (:func:`~jaxverify.bounds.output_linear_bounds`),
+so with ``sat_a >= 0`` (gs2) follows from
+
+    |(sat_a a_upper - sat_G) x| <= tau u_max - sat_a b_upper,
+    |(sat_a a_lower - sat_G) x| <= tau u_max + sat_a b_lower            (gs3)
+
+on the ellipsoid, i.e. ``[[b^2, [c, 0]], [*, P]] >= 0`` for each (``c``, ``b``) of (gs3). Both
+``c`` and ``b`` are affine in the variables, ``b^2`` is not; since ``b^2 >= 2 b0 b - b0^2`` for
+any ``b0``, the LMIs ``[[2 b0 b - b0^2, [c, 0]], [*, P]] >= 0`` (:class:`GeneralizedSectorBound`)
+imply (gs3) (and ``b >= b0 / 2 > 0``). The certificate records ``b0`` (``settings
+["saturation_b0"]``); :func:`~jaxverify.certificates.event_triggered.certify_event_triggered`
+re-solves with ``b0`` at the last solution's ``b`` until the objective settles (the
+convex-concave procedure: each round's problem contains the previous round's solution).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxverify._pytree import is_concrete
+from jaxverify.bounds import output_linear_bounds_jit
+from jaxverify.certificates.structure import sym
+from jaxverify.errors import SettingError
+from jaxverify.sdp.compile import LMI
+
+B0_START = 0.1
+"""``b0`` of a problem built without one (in the units of ``tau u_max``)."""
+B0_STARTS = (B0_START, 0.01, 1.0)
+"""The first round's ``b0`` values :func:`solve_rounds` tries, in order, until one is verified."""
+ROUNDS = 8
+"""Default most solves of :func:`solve_rounds`."""
+MAX_ROUNDS = 50
+ROUNDS_RTOL = 1e-3
+""":func:`solve_rounds` stops once a round improves the objective by less than this."""
+
+
+def check_b0(b0: Any, m: int):
+    """``saturation_b0``: one positive number per input channel (a number is broadcast); a
+    traced value (certified training) passes unchecked."""
+    if isinstance(b0, jax.core.Tracer):
+        return jnp.broadcast_to(b0, (m,))
+    try:
+        out = np.broadcast_to(np.asarray(b0, np.float64), (m,)).copy()
+    except (TypeError, ValueError):
+        raise SettingError(f"expected saturation_b0 a positive number or {m} of them, got "
+                           f"{b0!r}") from None
+    if not np.all(np.isfinite(out)) or np.any(out <= 0):
+        raise SettingError(f"expected saturation_b0 > 0 (the linearisation point of (gs3)), "
+                           f"got {out.tolist()}")
+    return out
+
+
+def generalized_sector_term(struct: Any, G3, sat_a, sat_G, L_held):
+    """(gs1)'s part beyond the sector ``[0, 1]`` of ``sat``, as a quadratic form of zeta:
+    ``Sym((v - u)^T (-Diag(sat_a) v + sat_G x(k_q)))``.
+
+    ``G3 = Col(p, m)`` maps zeta to the pre-activations and activations of (dnnqc), the
+    saturation being the last ``m`` of each; ``L_held`` selects ``x(k_q)``.
+    """
+    a, m = struct.a, struct.m
+    v, u = G3[a - m:a], G3[2 * a - m:2 * a]
+    return sym((v - u).T @ (-jnp.diag(sat_a) @ v + sat_G @ L_held))
+
+
+@dataclasses.dataclass(frozen=True)
+class GeneralizedSectorBound:
+    """One LMI of (gs3) for input channel ``channel``: ``[[2 b0 b - b0^2, [c, 0_psi]], [*, P]]
+    >= 0`` with ``c = sat_a a - sat_G``, ``b = tau u_max - sign sat_a off`` (``sign`` +1 for the
+    upper line, -1 for the lower), ``tau`` the saturation's entry of ``gamma``.
+    ``args = (a, off, sign, u_max, b0)``."""
+
+    psi: int
+    a: int
+    m: int
+    channel: int
+
+    def __call__(self, v, args):
+        a_row, off, sign, u_max, b0 = args
+        c = self.channel
+        tau = v["gamma"][self.a - self.m + c]
+        row = v["sat_a"][c] * a_row - v["sat_G"][c]
+        b = tau * u_max - sign * v["sat_a"][c] * off
+        row = jnp.hstack([row, jnp.zeros((self.psi,), row.dtype)])[None, :]
+        corner = jnp.reshape(2.0 * b0 * b - b0 ** 2, (1, 1))
+        return jnp.block([[corner, row], [row.T, v["P"]]])
+
+
+def generalized_sector_lmis(struct: Any, net: Any, model: Any, b0: Any) -> tuple[list[LMI], dict]:
+    """The LMIs of (gs3) (``gs_upper``, ``gs_lower``; ``[c]`` per channel when ``m > 1``) and
+    the facts behind them (the output lines on the region, JSON-able when concrete). jnp in the
+    weights and the radii: certified training differentiates through the lines."""
+    b0 = check_b0(b0, struct.m)
+    lines = output_linear_bounds_jit(net, jnp.asarray(model.p_bar, jnp.float64))
+    a_lo, b_lo, a_hi, b_hi = (jnp.asarray(t, jnp.float64) for t in lines)
+    lmis = []
+    for c in range(struct.m):
+        tag = "" if struct.m == 1 else f"[{c}]"
+        fn = GeneralizedSectorBound(struct.psi, struct.a, struct.m, c)
+        u_max = float(net.u_max)
+        lmis.append(LMI(f"gs_upper{tag}", fn, False, ">=0", (a_hi[c], b_hi[c], 1.0, u_max,
+                                                               b0[c])))
+        lmis.append(LMI(f"gs_lower{tag}", fn, False, ">=0", (a_lo[c], b_lo[c], -1.0, u_max,
+                                                               b0[c])))
+    concrete = all(is_concrete(t) for t in (a_lo, b_lo, a_hi, b_hi))
+    info = {"output_lines": {name: np.asarray(t).tolist() for name, t in
+                             (("a_lower", a_lo), ("b_lower", b_lo), ("a_upper", a_hi),
+                              ("b_upper", b_hi))} if concrete else None}
+    return lmis, info
+
+
+def next_b0(variables: Any, settings: Any, u_max: float) -> np.ndarray:
+    """The next round's ``b0``: the smaller ``b`` of (gs3)'s two lines at the solution, per
+    channel (``settings["output_lines"]`` as :func:`generalized_sector_lmis` records them)."""
+    lines = settings["output_lines"]
+    sat_a = np.atleast_1d(np.asarray(variables["sat_a"], np.float64))
+    tau = np.asarray(variables["gamma"], np.float64)[-sat_a.size:]  # the saturation's entries
+    b = np.minimum(tau * u_max - sat_a * np.asarray(lines["b_upper"]),
+                   tau * u_max + sat_a * np.asarray(lines["b_lower"]))
+    return np.maximum(b, 1e-12)
+
+
+def solve_rounds(solve_at: Callable[[Any], Any], u_max: float, b0: Any = None, *,
+                 rounds: int = ROUNDS, rtol: float = ROUNDS_RTOL):
+    """The convex-concave procedure of (gs3): ``solve_at(b0)`` (a certificate), then again at
+    the solution's ``b`` (:func:`next_b0`) until the objective improves by less than ``rtol``
+    (relative) or after ``rounds`` solves. Without ``b0``, the first round tries
+    :data:`B0_STARTS` until one is verified.
+
+    Returns:
+        The verified certificate with the smallest objective (else the first round's), its
+        ``solver["saturation_rounds"]`` listing every round (``b0``, status, objective) and its
+        ``timings`` summed over all of them.
+    """
+    rounds = int(rounds)
+    if not 1 <= rounds <= MAX_ROUNDS:
+        raise SettingError(f"expected saturation_rounds in [1, {MAX_ROUNDS}], got {rounds}")
+    history, certs = [], []
+
+    def run(point):
+        cert = solve_at(point)
+        history.append({"b0": np.asarray(point, np.float64).tolist(),
+                        "status": cert.status.value, "objective": cert.objective})
+        certs.append(cert)
+        return cert
+
+    starts = B0_STARTS if b0 is None else (b0,)
+    for point in starts:
+        best = run(point)
+        if best.verified or len(certs) >= rounds:
+            break
+    while best.verified and len(certs) < rounds:
+        cert = run(next_b0(best.variables, best.settings, u_max))
+        if not cert.verified:
+            break
+        improved = cert.objective < best.objective - rtol * abs(best.objective)
+        if cert.objective < best.objective:
+            best = cert
+        if not improved:
+            break
+    timings = {key: float(sum(c.timings.get(key, 0.0) for c in certs))
+               for key in ("build_s", "solve_s", "check_s")}
+    timings["solves"] = int(sum(c.timings.get("solves", 1) for c in certs))
+    solver = {**best.solver, "saturation_rounds": history}
+    return dataclasses.replace(best, solver=solver, timings=timings)

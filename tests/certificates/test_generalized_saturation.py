@@ -1,0 +1,188 @@
+"""The generalized sector condition of the saturation (``saturation="generalized"``): the
+lemma by sampling (hypothesis), the quadratic form (gs1), the premise (gs2) at sampled held
+states of a verified certificate, a certificate where the local sector has none, its re-check
+from the file, and the refusals. Small network (tests.helpers.lqr_weights, 2-4-4-1)."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxverify import Certificate, check_certificate, network_from_weights, pendulum, save_weights
+from jaxverify.activations import saturation
+from jaxverify.certificates import (
+    build_event_triggered, certify_event_triggered, certify_self_triggered, certify_time_triggered,
+)
+from jaxverify.certificates.saturation import (
+    check_b0, generalized_sector_term, solve_rounds,
+)
+from jaxverify.certificates.theorem1 import Theorem1Structure
+from jaxverify.errors import SettingError
+from jaxverify.network import preactivations
+from jaxverify.validation import proof_trace_event_triggered
+from tests.helpers import lqr_weights, run_cli
+
+U_MAX = 0.7
+ETC = dict(eps1=0.003, eps2=0.002, vartheta_min=1, vartheta_max=2)
+WIDE = 1.0
+"""A region radius where the local sector of sat leaves (ma1) infeasible for this network."""
+
+
+@pytest.fixture(autouse=True, scope="module")
+def float64_module():
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(scope="module")
+def net():
+    with jax.enable_x64(True):
+        yield network_from_weights(lqr_weights(), u_max=U_MAX)
+
+
+@pytest.fixture(scope="module")
+def certs(net):
+    """The local sector and the generalized sector condition at delta_rho = WIDE."""
+    with jax.enable_x64(True):
+        loop = pendulum(profile="sound", with_sector=True)
+        return {sat: certify_event_triggered(loop, net, delta_rho=WIDE, saturation=sat, **ETC)
+                for sat in ("model", "generalized")}
+
+
+@settings(max_examples=300, deadline=None)
+@given(v=st.floats(-50, 50), d=st.floats(-1, 1), u_max=st.floats(0.01, 10))
+def test_the_lemma_psi_times_psi_minus_w_is_nonpositive(v, d, u_max):
+    """|v - w| <= u_max implies psi(v) (psi(v) - w) <= 0, psi(v) = v - sat(v)."""
+    w = v - d * u_max
+    with jax.enable_x64(True):
+        psi = v - float(saturation(u_max).fn(jnp.asarray(v, jnp.float64)))
+    assert psi * (psi - w) <= 1e-12 * (1.0 + abs(v) * (abs(v) + abs(w)))
+
+
+def test_the_quadratic_form_is_gs1():
+    """zeta^T term zeta = 2 (v - u) (-sat_a v + sat_G x(k_q)) for random zeta."""
+    rng = np.random.default_rng(0)
+    s = Theorem1Structure(n=2, psi=1, m=1, w=1, kappa=2, widths=(3, 1), blocks=(2,),
+                          generalized_saturation=True)
+    G3 = rng.normal(size=(2 * s.a, s.nbar))
+    sat_a, sat_G = np.array([0.3]), rng.normal(size=(1, 2))
+    T = np.asarray(generalized_sector_term(s, jnp.asarray(G3), sat_a, sat_G, s.L8))
+    for _ in range(5):
+        zeta = rng.normal(size=s.nbar)
+        v, u, x_held = G3[s.a - 1] @ zeta, G3[2 * s.a - 1] @ zeta, s.L8 @ zeta
+        want = 2 * (v - u) * (-sat_a[0] * v + sat_G[0] @ x_held)
+        assert zeta @ T @ zeta == pytest.approx(want, rel=1e-10, abs=1e-12)
+
+
+def test_generalized_certifies_where_the_local_sector_cannot(certs):
+    assert not certs["model"].verified
+    cert = certs["generalized"]
+    assert cert.verified and cert.sound, cert.message
+    assert cert.ellipsoid.area > 1.0  # the local sector's best here is 0.99 (delta_rho 0.5)
+    st_ = cert.settings
+    assert st_["saturation_mode"] == "generalized" and len(st_["saturation_b0"]) == 1
+    relies = cert.claim["relies_on"]
+    assert relies["saturation_b0"] == st_["saturation_b0"] and relies["output_lines"]
+    rounds = cert.solver["saturation_rounds"]
+    assert len(rounds) == cert.timings["solves"] >= 1
+    assert min(r["objective"] for r in rounds if r["status"] == "verified") == cert.objective
+
+
+def test_the_premise_gs2_holds_at_sampled_held_states(certs, net):
+    """At states of the ellipse inside the region: |sat_a v - sat_G x| <= tau u_max, and with
+    it (gs1): 2 (v - sat v)(tau sat v - sat_a v + sat_G x) >= 0."""
+    cert = certs["generalized"]
+    P1 = np.asarray(cert.P1)
+    rng = np.random.default_rng(1)
+    L = np.linalg.cholesky(np.linalg.inv(P1))
+    d = rng.normal(size=(20000, 2))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    x = (rng.uniform(size=(20000, 1)) ** 0.5 * d) @ L.T  # in x^T P1 x <= 1, boundary included
+    x = np.vstack([x, d @ L.T])
+    W1 = np.asarray(net.weights[0])
+    x = x[np.all(np.abs(x @ W1.T) <= WIDE, axis=1)]
+    assert len(x) > 1000
+    with jax.enable_x64(True):
+        v = np.asarray(preactivations(net, jnp.asarray(x))[-1])[:, 0]
+    var = cert.variables
+    tau, sat_a, sat_G = float(np.asarray(var["gamma"])[-1]), float(var["sat_a"][0]), np.asarray(var["sat_G"])[0]
+    lhs = np.abs(sat_a * v - x @ sat_G)
+    assert np.all(lhs <= tau * U_MAX * (1 + 1e-9))
+    assert np.max(np.abs(v)) > U_MAX  # the saturation is active on the ellipse
+    u = np.clip(v, -U_MAX, U_MAX)
+    assert np.all(2 * (v - u) * (tau * u - sat_a * v + x @ sat_G) >= -1e-12)
+
+
+def test_the_file_is_rechecked_and_b0_is_needed(certs, net, tmp_path, capsys):
+    doc = certs["generalized"].to_json_dict()
+    report = check_certificate(Certificate.from_json_dict(doc), net, doc=doc)
+    assert report.ok, report.failures
+    assert "gs_upper" in report.lmi_max_eig and "gs_lower" in report.lmi_max_eig
+    edited = json.loads(json.dumps(doc))
+    del edited["settings"]["saturation_b0"]
+    report = check_certificate(Certificate.from_json_dict(edited), net, doc=edited)
+    assert not report.ok and "saturation_b0" in " ".join(report.failures)
+    edited = json.loads(json.dumps(doc))
+    edited["variables"]["sat_G"] = (10 * np.asarray(doc["variables"]["sat_G"])).tolist()
+    report = check_certificate(Certificate.from_json_dict(edited), net, doc=edited)
+    assert not report.ok
+    # and by the CLI
+    save_weights(net, tmp_path / "w.npz")
+    (tmp_path / "c.json").write_text(json.dumps(doc))
+    code, out, err = run_cli(capsys, "check", str(tmp_path / "c.json"), "--weights",
+                             str(tmp_path / "w.npz"))
+    assert code == 0, out + err
+
+
+def test_one_round_at_a_given_b0_is_one_solve(net):
+    with jax.enable_x64(True):
+        loop = pendulum(profile="sound", with_sector=True)
+        cert = certify_event_triggered(loop, net, delta_rho=WIDE, saturation="generalized",
+                                       saturation_b0=0.05, saturation_rounds=1, **ETC)
+    assert cert.timings["solves"] == 1
+    assert cert.settings["saturation_b0"] == [0.05]
+    assert cert.solver["saturation_rounds"][0]["b0"] == 0.05
+
+
+def test_refusals(net):
+    with jax.enable_x64(True):
+        loop = pendulum(profile="sound", with_sector=True)
+        with pytest.raises(SettingError, match="generalized"):
+            certify_time_triggered(loop, net, delta_rho=0.3, saturation="generalized")
+        with pytest.raises(SettingError, match="generalized"):
+            certify_self_triggered(loop, net, delta_rho=0.3, s_max=2, saturation="generalized")
+        with pytest.raises(SettingError, match="profile='sound'"):
+            build_event_triggered(pendulum(profile="paper"), net, delta_rho=0.3,
+                                  profile="paper", saturation="generalized", **ETC)
+        with pytest.raises(SettingError, match="saturation_b0 > 0"):
+            build_event_triggered(loop, net, delta_rho=0.3, saturation="generalized",
+                                  saturation_b0=-1.0, **ETC)
+    with pytest.raises(SettingError, match="saturation_rounds"):
+        solve_rounds(lambda b0: None, U_MAX, rounds=0)
+    with pytest.raises(SettingError, match="saturation_b0"):
+        check_b0([1.0, 2.0], 1)
+
+
+def test_the_proof_trace_says_it_is_not_built(certs, net):
+    with jax.enable_x64(True), pytest.raises(SettingError, match="generalized"):
+        proof_trace_event_triggered(certs["generalized"], pendulum(profile="sound", with_sector=True),
+                                    net, np.array([0.01, 0.0]), 1, 4)
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (("--scheme", "stc", "--saturation", "generalized"), "--saturation"),
+    (("--scheme", "etc", "--profile", "paper", "--saturation", "generalized"), "--saturation"),
+    (("--scheme", "etc", "--saturation", "generalized", "--saturation-rounds", "0"),
+     "--saturation-rounds"),
+])
+def test_cli_refusals(argv, fragment, tmp_path, net, capsys):
+    save_weights(net, tmp_path / "w.npz")
+    code, out, err = run_cli(capsys, "certify", *argv, "--weights", str(tmp_path / "w.npz"),
+                             "--delta-rho", "0.3")
+    assert code == 2
+    lines = [ln for ln in err.strip().splitlines() if ln]
+    assert len(lines) == 1 and fragment in lines[0], err
