@@ -4,8 +4,8 @@ The local sector of ``sat`` (DESIGN item 5) needs ``|v| <= u_bar`` for the netwo
 ``v`` on the whole region, and gives ``sat(v) / v in [u_max / u_bar, 1]``: the larger the region,
 the weaker the controller the proof must allow for. The generalized sector condition of
 Gomes da Silva and Tarbouriech (IEEE TAC 50(1), 2005, "Antiwindup design with guaranteed
-regions of stability: an LMI-based approach", Lemma 1; also Tarbouriech et al., *Stability and
-Stabilization of Linear Systems with Saturating Actuators*, Springer 2011, Lemma 1.6) lets the
+regions of stability: an LMI-based approach", Lemma 1; also in Tarbouriech et al., *Stability
+and Stabilization of Linear Systems with Saturating Actuators*, Springer 2011) lets the
 weakest controller be any linear one instead. For the dead zone ``psi(v) = v - sat(v)`` and any
 ``w``,
 
