@@ -14,16 +14,14 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from jaxverify._pytree import is_concrete
 from jaxverify.certificates.problem import (
     Problem, base_settings, check_common, check_real, check_vartheta, claim_of, default_options,
     setup, xi_ratio_lmis,
 )
 from jaxverify.certificates.objectives import solve_problem
 from jaxverify.certificates.saturation import (
-    B0_START, ROUNDS as SAT_ROUNDS, check_b0, generalized_sector_lmis, solve_rounds,
+    B0_START, ROUNDS as SAT_ROUNDS, generalized_sector_lmis, solve_rounds,
 )
 from jaxverify.certificates.theorem1 import Ma1, Theorem1Structure, decision_shapes
 from jaxverify.certificates.validity import GAP_INTERSAMPLE, validity_lmis
@@ -84,10 +82,9 @@ def build_event_triggered(
     lmis += xi_ratio_lmis(xi_ratio)
     gs_info = {}
     if generalized:
-        b0 = check_b0(B0_START if saturation_b0 is None else saturation_b0, struct.m)
-        gs, gs_info = generalized_sector_lmis(struct, net, model, b0)
+        gs, gs_info = generalized_sector_lmis(
+            struct, net, model, B0_START if saturation_b0 is None else saturation_b0)
         lmis += gs
-        gs_info["saturation_b0"] = np.asarray(b0).tolist() if is_concrete(b0) else None
     steps = vt_u if profile == "sound" else 1
     valid, valid_reasons, valid_info = validity_lmis(struct, loop, model, steps=steps)
     if profile == "paper" and vt_u > 1:

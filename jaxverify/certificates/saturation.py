@@ -122,16 +122,16 @@ class GeneralizedSectorBound:
 
 def generalized_sector_lmis(struct: Any, net: Any, model: Any, b0: Any) -> tuple[list[LMI], dict]:
     """The LMIs of (gs3) (``gs_upper``, ``gs_lower``; ``[c]`` per channel when ``m > 1``) and
-    the facts behind them (the output lines on the region, JSON-able when concrete). jnp in the
+    the facts behind them (the output lines on the region and ``b0``, JSON-able when concrete,
+    for ``settings``). jnp in the
     weights and the radii: certified training differentiates through the lines."""
     b0 = check_b0(b0, struct.m)
     lines = output_linear_bounds_jit(net, jnp.asarray(model.p_bar, jnp.float64))
     a_lo, b_lo, a_hi, b_hi = (jnp.asarray(t, jnp.float64) for t in lines)
-    lmis = []
+    lmis, u_max = [], float(net.u_max)
     for c in range(struct.m):
         tag = "" if struct.m == 1 else f"[{c}]"
         fn = GeneralizedSectorBound(struct.psi, struct.a, struct.m, c)
-        u_max = float(net.u_max)
         lmis.append(LMI(f"gs_upper{tag}", fn, False, ">=0", (a_hi[c], b_hi[c], 1.0, u_max,
                                                                b0[c])))
         lmis.append(LMI(f"gs_lower{tag}", fn, False, ">=0", (a_lo[c], b_lo[c], -1.0, u_max,
@@ -139,7 +139,8 @@ def generalized_sector_lmis(struct: Any, net: Any, model: Any, b0: Any) -> tuple
     concrete = all(is_concrete(t) for t in (a_lo, b_lo, a_hi, b_hi))
     info = {"output_lines": {name: np.asarray(t).tolist() for name, t in
                              (("a_lower", a_lo), ("b_lower", b_lo), ("a_upper", a_hi),
-                              ("b_upper", b_hi))} if concrete else None}
+                              ("b_upper", b_hi))} if concrete else None,
+            "saturation_b0": np.asarray(b0).tolist() if is_concrete(b0) else None}
     return lmis, info
 
 

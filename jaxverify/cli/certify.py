@@ -405,8 +405,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
             "eps1": eps1, "eps2": eps2, "mu": args.mu, "g": args.g, "s_max": args.s_max,
             "profile": args.profile, "objective": args.objective, "options": options,
             "saturation": args.saturation, "xi_ratio": args.xi_ratio, "bounds": args.bounds,
-            **({"saturation_rounds": args.saturation_rounds}
-               if args.saturation == "generalized" else {})}
+            "saturation_rounds": args.saturation_rounds}  # each scheme takes what it accepts
     with jax.enable_x64(True):
         net, weights_path = load_network(args.weights, u_max)
         try:

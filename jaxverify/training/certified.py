@@ -41,7 +41,7 @@ import optax
 from jaxverify.certificates.event_triggered import build_event_triggered
 from jaxverify.certificates.objectives import minimise_weighted_trace
 from jaxverify.certificates.problem import check_real
-from jaxverify.certificates.saturation import B0_START, next_b0 as saturation_b0
+from jaxverify.certificates.saturation import B0_START, next_b0
 from jaxverify.errors import SettingError, SolverError
 from jaxverify.network import Network, network_from_weights
 from jaxverify.sdp.solve import SolverOptions
@@ -94,7 +94,7 @@ class CertificateSettings:
     bounds: str = "crown"
     system: str = "pendulum"
     saturation: str = "model"
-    saturation_b0: float | None = None
+    saturation_b0: float | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.saturation not in SATURATIONS:
@@ -337,7 +337,7 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     solves = state.solves + 1 + len(result.solver.get("backoff", [])[1:])
     record = {"step": state.step + 1, "status": result.status.value}
     t1 = time.perf_counter()
-    sens, scale, next_b0 = None, settings.lam, None
+    sens, scale, b0_next = None, settings.lam, None
     if result.verified and result.duals:
         sens = sensitivity(result, grad_objective, concrete, "objective")
         P1 = np.asarray(result.variables["P"], np.float64)[:problem.n, :problem.n]
@@ -348,9 +348,9 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
         inv = np.linalg.inv(P1)
         next_weight, certified = 0.5 * (inv + inv.T), theta
         if "sat_b0" in theta:  # the next round of the convex-concave procedure
-            next_b0 = jnp.asarray(saturation_b0(result.variables, problem.settings,
-                                                float(problem.settings["u_max"])))
-            record["sat_b0"] = np.asarray(next_b0).tolist()
+            b0_next = jnp.asarray(next_b0(result.variables, problem.settings,
+                                          float(problem.settings["u_max"])))
+            record["sat_b0"] = np.asarray(b0_next).tolist()
     else:
         relaxed = phase1(problem, options)
         solves += 1
@@ -395,8 +395,8 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
              **({"sat_b0": 0.0} if "sat_b0" in theta else {})}
     theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
                                    rates)
-    if next_b0 is not None:
-        theta = {**theta, "sat_b0": next_b0}
+    if b0_next is not None:
+        theta = {**theta, "sat_b0": b0_next}
     at = trained_settings(state.theta, cert, settings)
     record.update(mse=mse_value, mse_weight=weight, term=float(term),
                   loss=factor * mse_value + scale * term,
