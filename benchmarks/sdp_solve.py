@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -153,8 +154,13 @@ def sound_profile(net, repeats: int, old_threads: bool = False) -> dict:
 def one_shot(args, repeats: int) -> dict:
     """``jaxverify certify ARGS --json`` as fresh processes (``python -m jaxverify.cli``,
     wall clock): the first with an empty compilation cache (``JAXVERIFY_CACHE_DIR``), then
-    ``repeats`` with the cache it filled. Also the time of ``import jaxverify.cli`` alone."""
-    runs = []
+    ``repeats`` with the cache it filled, each followed by one with the stored exports
+    (:mod:`jaxverify.sdp.exported`) removed first (so it traces the LMI linearisations again and
+    stores them; XLA's compilation still comes from the cache). Also the time of ``import
+    jaxverify.cli`` alone."""
+    from jaxverify.sdp.exported import SUBDIR
+
+    runs, unexported = [], []
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "JAXVERIFY_CACHE_DIR": str(Path(tmp) / "xla"),
                "PYTHONPATH": os.pathsep.join([str(ROOT), *filter(None, [
@@ -163,8 +169,10 @@ def one_shot(args, repeats: int) -> dict:
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", "import jaxverify.cli"], env=env, check=True)
         import_s = time.perf_counter() - t0
-        for i in range(1 + repeats):
+        for i in range(1 + 2 * repeats):
             out = Path(tmp) / f"cert{i}.json"
+            if i and i % 2 == 0:
+                shutil.rmtree(Path(tmp) / "xla" / SUBDIR)
             t0 = time.perf_counter()
             proc = subprocess.run([sys.executable, "-m", "jaxverify.cli", "certify", *args,
                                    "--json", str(out)], env=env, capture_output=True,
@@ -174,19 +182,22 @@ def one_shot(args, repeats: int) -> dict:
                 raise SystemExit(f"jaxverify certify exited {proc.returncode}: {proc.stderr}")
             cert = json.loads(out.read_text())
             cached = sum(1 for f in (Path(tmp) / "xla").rglob("*") if f.is_file())
-            runs.append({"wall_s": wall, "status": cert["status"], "cache_files": cached,
-                         "ipm_status": cert["solver"].get("ipm_status"),
-                         "iterations": cert["solver"].get("iterations"),
-                         "objective": cert["objective"],
-                         **{k: cert["timings"][k] for k in ("build_s", "solve_s", "check_s")}})
+            (unexported if i and i % 2 == 0 else runs).append({
+                "wall_s": wall, "status": cert["status"], "cache_files": cached,
+                "ipm_status": cert["solver"].get("ipm_status"),
+                "iterations": cert["solver"].get("iterations"), "objective": cert["objective"],
+                **{k: cert["timings"][k] for k in ("build_s", "solve_s", "check_s")}})
     warm = statistics.median(r["wall_s"] for r in runs[1:])
     return {"cli": "jaxverify certify " + " ".join(args), "import_s": import_s,
-            "cold": runs[0], "warm": runs[1:], "warm_wall_s_median": warm}
+            "cold": runs[0], "warm": runs[1:], "warm_wall_s_median": warm,
+            "warm_unexported": unexported,
+            "warm_unexported_wall_s_median": statistics.median(r["wall_s"] for r in unexported)}
 
 
 ROWS = ("SDP solve time: Clarabel / IPM",
         "sound-profile certify, warm build+solve+check: HKM / NT",
-        "jaxverify certify one-shot wall: cold / warm compilation cache")
+        "jaxverify certify one-shot wall: cold / warm compilation cache",
+        "jaxverify certify one-shot wall, warm cache: exports removed / stored")
 """The rows of :func:`rows` (benchmarks/run.py)."""
 
 
@@ -239,19 +250,23 @@ def sound_row(quick: bool) -> dict:
                f"{last['HKM']['objective']:.4f}){extra}", _base(quick), sound)
 
 
-def cli_row(quick: bool) -> dict:
+def cli_row(quick: bool) -> list[dict]:
     """Quick: the paper profile's command (the shorter solve), 1 warm run; full: the sound
     profile's, 2 warm runs."""
     cli = one_shot(PAPER_ARGS if quick else SOUND_ARGS, 1 if quick else 2)
-    return row(ROWS[2], cli["cold"]["wall_s"] / cli["warm_wall_s_median"],
-               f"{' '.join(cli['cli'].split()[2:])}: cold {_breakdown(cli['cold'])}; warm "
-               f"{_breakdown(cli['warm'][-1])}; import jaxverify.cli alone "
-               f"{seconds(cli['import_s'])}", cli["cli"], cli)
+    return [row(ROWS[2], cli["cold"]["wall_s"] / cli["warm_wall_s_median"],
+                f"{' '.join(cli['cli'].split()[2:])}: cold {_breakdown(cli['cold'])}; warm "
+                f"{_breakdown(cli['warm'][-1])}; import jaxverify.cli alone "
+                f"{seconds(cli['import_s'])}", cli["cli"], cli),
+            row(ROWS[3], cli["warm_unexported_wall_s_median"] / cli["warm_wall_s_median"],
+                f"exports removed {_breakdown(cli['warm_unexported'][-1])}; stored "
+                f"{_breakdown(cli['warm'][-1])} (alternating, {len(cli['warm'])} each)",
+                cli["cli"], {"see": ROWS[2]})]
 
 
 def rows(quick: bool) -> list[dict]:
     """The table rows of benchmarks/run.py (:data:`ROWS`)."""
-    return [clarabel_row(quick), sound_row(quick), cli_row(quick)]
+    return [clarabel_row(quick), sound_row(quick), *cli_row(quick)]
 
 
 def table(rows: list[dict]) -> str:
@@ -315,7 +330,7 @@ def main() -> int:
                         help="only the sound profile (NT vs HKM) and the one-shot CLI timings")
     args = parser.parse_args()
     if args.sound:
-        for r in (sound_row(args.quick), cli_row(args.quick)):
+        for r in (sound_row(args.quick), *cli_row(args.quick)):
             print(f"{r['name']}: {r['ratio']:.3g}x  {r['detail']}")
         return 0
     weights = find_pendulum_weights()

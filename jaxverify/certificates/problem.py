@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxverify._pytree import is_concrete
-from jaxverify.bounds import BOUNDS_METHODS, Interval, network_sectors
+from jaxverify.bounds import BOUNDS_METHODS, Interval, network_sectors_jit
 from jaxverify.certificates.structure import PROFILES, LoopStructure
 from jaxverify.certificates.validity import iqc_check
 from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
@@ -232,7 +232,7 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
                          f"neuron), got {np.shape(delta_rho)[0]}")
     radii = jnp.broadcast_to(jnp.asarray(delta_rho, dtype), (a1,))
     box = Interval(-radii, radii)
-    ns = network_sectors(net, box, start="preactivation", radius_rule=profile, bounds=bounds)
+    ns = network_sectors_jit(net, box, start="preactivation", radius_rule=profile, bounds=bounds)
     rho_h, sigma_true = ns.rho.astype(dtype), ns.sigma.astype(dtype)
     out = ns.intervals[-1]
     u_bar = jnp.maximum(jnp.abs(out.lower), jnp.abs(out.upper)).astype(dtype)

@@ -221,6 +221,22 @@ def m_dnn(rho, sigma, gamma, a: int):
     return U.T @ mid @ U
 
 
+def dnn_term(G3, rho, sigma, gamma, a: int):
+    """``G3^T M_DNN G3`` with ``M_DNN`` of :func:`m_dnn`, as ``C^T Mg D + D^T Mg C`` (``C =
+    [M_s, -I] G3``, ``D = [-M_r, I] G3``, ``Mg = diag(gamma)``): the same matrix, without the
+    ``2a x 2a`` products, whose tangents dominated the linearisation of (ma1)."""
+    rho = jnp.broadcast_to(jnp.asarray(rho), (a,))
+    sigma = jnp.broadcast_to(jnp.asarray(sigma), (a,))
+    gamma = jnp.asarray(gamma)
+    if gamma.shape != (a,):
+        raise ShapeError(f"expected gamma of shape {(a,)}, got {tuple(gamma.shape)}")
+    top, bottom = G3[:a], G3[a:]  # v-rows and w-rows of the stacked (v, w) selector
+    C = sigma[:, None] * top - bottom  # [M_s, -I] G3
+    D = bottom - rho[:, None] * top  # [-M_r, I] G3
+    CgD = (C.T * gamma) @ D
+    return CgD + CgD.T
+
+
 def iqc_multiplier(M_Theta, blocks: tuple[int, ...], lam):
     """``blockdiag(lam_1 M_1, ..., lam_b M_b)`` for the stacked IQCs (DESIGN.md item 2)."""
     M = jnp.asarray(M_Theta)

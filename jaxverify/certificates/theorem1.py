@@ -45,7 +45,7 @@ import numpy as np
 
 from jaxverify.certificates.saturation import generalized_sector_term
 from jaxverify.certificates.structure import (
-    LoopStructure, check_lmi_settings, check_profile, iqc_multiplier, m_dnn, sym,
+    LoopStructure, check_lmi_settings, check_profile, dnn_term, iqc_multiplier, sym,
 )
 from jaxverify.sdp.variables import take
 
@@ -158,13 +158,12 @@ def theorem1_parts(d, struct, loop, net_weights, rho, sigma, eps1, eps2, *, prof
     b = theorem1_blocks(struct, loop, net_weights, profile)
     L1, G1, G2, G3, E = struct.L1, b["G1"], b["G2"], b["G3"], b["eta_next"]
     M_lam = iqc_multiplier(loop.iqc.M_Theta, struct.blocks, v["lam"])  # lam * M_Theta
-    M_dnn = m_dnn(rho, sigma, v["gamma"], struct.a)  # (dnnqc)
     Q = q_matrix(struct, v["Xi1"], v["Xi2"], eps1, eps2)  # beta(theta_j) of (as2), (84)
     G = (
         E.T @ P @ E  # (A L1 + B Sigma1 Lambda1)^T P (A L1 + B Sigma1 Lambda1)
         + G1.T @ (T2 - T1) @ G1
         + G2.T @ M_lam @ G2
-        + G3.T @ M_dnn @ G3
+        + dnn_term(G3, rho, sigma, v["gamma"], struct.a)  # G3^T M_DNN G3, (dnnqc)
         + sym(b["R1"].T @ R @ b["R2"] - b["R5"].T @ R @ b["R6"] + N1 @ b["R9"] + N2 @ b["R10"])
         - L1.T @ P @ L1
         + Q

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxverify.certificates.structure import (
-    LoopStructure, check_lmi_settings, check_profile, iqc_multiplier, m_dnn, sym,
+    LoopStructure, check_lmi_settings, check_profile, dnn_term, iqc_multiplier, sym,
 )
 from jaxverify.sdp.variables import take
 
@@ -182,13 +182,12 @@ def theorem2_parts(d, struct, loop, net_weights, rho, sigma, eps1, eps2, *, prof
     b = theorem2_blocks(struct, loop, net_weights, profile) if blocks is None else blocks
     L1, G1, G2, G3, E = struct.L1, b["G1"], b["G2"], b["G3"], b["eta_next"]
     M_lam = iqc_multiplier(loop.iqc.M_Theta, struct.blocks, v["lam"])  # lam * M_Theta
-    M_dnn = m_dnn(rho, sigma, v["gamma"], struct.a)  # (dnnqc)
     S = b["R11"].T @ xi_tilde(v["Xi1"], v["Xi2"], eps1, eps2) @ b["R11"]  # (st3) on zeta-bar
     G_noS = (
         E.T @ P @ E  # (A L1 + B Sigma1 Lambda1)^T P (A L1 + B Sigma1 Lambda1): V-bar(k+1)
         + G1.T @ (T2 - T1) @ G1
         + G2.T @ M_lam @ G2  # r^T (lam M_Theta) r
-        + G3.T @ M_dnn @ G3  # (95)
+        + dnn_term(G3, rho, sigma, v["gamma"], struct.a)  # G3^T M_DNN G3 (dnnqc), (95)
         + sym(b["R1"].T @ R @ b["R2"] - b["R5"].T @ R @ b["R6"] + N1 @ b["R9"] + N2 @ b["R10"])
         - L1.T @ P @ L1  # V-bar(k)
     )

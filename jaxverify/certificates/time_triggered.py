@@ -24,8 +24,8 @@ from jaxverify.certificates.result import Certificate
 from jaxverify.certificates.structure import (
     LoopStructure,
     check_lmi_settings,
+    dnn_term,
     iqc_multiplier,
-    m_dnn,
 )
 from jaxverify.sdp.compile import LMI
 from jaxverify.sdp.solve import SolverOptions
@@ -62,9 +62,9 @@ def time_triggered_lmi(d, struct, loop, net_weights, rho, sigma) -> dict:
     r = C @ E_eta + D @ ubar
     G3 = jnp.vstack([Pi_px @ (s.Lambda2 @ E_eta) + Pi_pm @ E_m, jnp.asarray(E_m, Pi_px.dtype)])
     M_lam = iqc_multiplier(loop.iqc.M_Theta, s.blocks, v["lam"])
-    M_dnn = m_dnn(rho, sigma, v["gamma"], s.a)
     P = v["P"]
-    F = eta_next.T @ P @ eta_next - E_eta.T @ P @ E_eta + r.T @ M_lam @ r + G3.T @ M_dnn @ G3
+    F = (eta_next.T @ P @ eta_next - E_eta.T @ P @ E_eta + r.T @ M_lam @ r
+         + dnn_term(G3, rho, sigma, v["gamma"], s.a))  # G3^T M_DNN G3
     return {"time_triggered": F}
 
 

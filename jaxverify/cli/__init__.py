@@ -15,8 +15,10 @@ that ``--help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
+import threading
 from pathlib import Path
 
 from jaxverify.cli import certify, check, reproduce, simulate, train, validate
@@ -25,7 +27,7 @@ from jaxverify.cli._common import (
 )
 from jaxverify.errors import JaxVerifyError
 
-__all__ = ["CACHE_ENV", "EXIT_USAGE", "CLIError", "build_parser", "main"]
+__all__ = ["CACHE_ENV", "EXIT_USAGE", "CLIError", "build_parser", "entry", "main"]
 
 
 def _version() -> str:
@@ -80,6 +82,24 @@ def _apply_config(parser: argparse.ArgumentParser, argv: list[str]) -> None:
     known, _ = pre.parse_known_args(argv[1:])
     if known.config:
         apply_config(command, known.config)
+
+
+def entry() -> None:
+    """The ``jaxverify`` command: :func:`main`, then the process ends without the interpreter's
+    teardown where nothing is left to tear down (no Ray, no thread but this one).
+
+    That teardown (JAX's ``clean_up`` and the collection of every module's objects) took
+    1.0-1.3 s after a one-shot ``certify`` on the 2-core machine, longer than the float64 check.
+    Every output is written and closed before :func:`main` returns; here stdout, stderr and
+    the logging handlers are flushed before ``os._exit``. An exception leaves as usual.
+    """
+    code = main()
+    if "ray" in sys.modules or threading.active_count() > 1:
+        sys.exit(code)  # their exit handlers stop processes and threads
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def main(argv: list[str] | None = None) -> int:

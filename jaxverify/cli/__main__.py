@@ -1,7 +1,5 @@
 """``python -m jaxverify.cli``: the same as the ``jaxverify`` command."""
 
-import sys
+from jaxverify.cli import entry
 
-from jaxverify.cli import main
-
-sys.exit(main())
+entry()

@@ -5,7 +5,9 @@ affine in them (DESIGN.md, "one JAX definition of each LMI"). :func:`compile_pro
 each into ``F(d) = F0 + J d`` (``F0 = fn(0)``, ``J = jacfwd(fn)(0)``, float64, symmetrised,
 sparse), after checking that ``fn`` is affine at a random probe point. The solvers
 (:mod:`jaxverify.sdp.solve`) work on this compiled form; the float64 check calls the
-original functions again.
+original functions again. Where JAX's persistent compilation cache is set (the command line),
+the linearisations of the LMIs with ``args`` are kept as stored exports
+(:mod:`jaxverify.sdp.exported`), so that a new process does not trace them again.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from jaxverify.sdp.exported import stored_call
 from jaxverify.sdp.variables import Vars, VariableSpec
 from jaxverify.errors import SettingError, ShapeError
 
@@ -92,16 +95,20 @@ class CompiledProblem:
 def _linearise(f: Callable[[jax.Array], jax.Array], m: int,
                what: str) -> tuple[np.ndarray, np.ndarray]:
     """Value at 0 and Jacobian ``(*out, m)`` of ``f`` (one jacfwd); raises if not affine."""
-    zero = jnp.zeros(m, dtype=jnp.float64)
-    jac, val = jax.jacfwd(lambda d: (f(d),) * 2, has_aux=True)(zero)
+    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
+
+    @jax.jit  # one trace and one (cached) compilation instead of op-by-op dispatch
+    def linearisation(probe):
+        jac, val = jax.jacfwd(lambda d: (f(d),) * 2, has_aux=True)(jnp.zeros(m))
+        return val, jac, f(probe), f(-probe)
+
+    val, jac, *probed = linearisation(probe)
     f0, jac = np.asarray(val, dtype=np.float64), np.asarray(jac, dtype=np.float64)
     if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(jac))):
         raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
     jac2 = jac.reshape(-1, m)
-    probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(m)
-    for p in (probe, -probe):
-        got = np.asarray(f(jnp.asarray(p)), dtype=np.float64).reshape(-1)
-        _check_affine(what, got, f0.reshape(-1), jac2, p)
+    for p, got in zip((probe, -probe), probed):
+        _check_affine(what, np.asarray(got, dtype=np.float64).reshape(-1), f0.reshape(-1), jac2, p)
     return f0, jac
 
 
@@ -151,7 +158,7 @@ def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, np.ndar
     except TypeError as exc:  # fn not hashable
         raise SettingError(f"expected a hashable fn for LMI {lmi.name!r} with args: {exc}") \
             from None
-    f0, jac, finite, errors, scale = lin(lmi.args, probe)
+    f0, jac, finite, errors, scale = stored_call(lin, (lmi.args, probe), (lmi.fn, spec))
     what = f"LMI {lmi.name!r}"
     if not bool(finite):
         raise SettingError(f"{what} or its Jacobian is not finite at d = 0")

@@ -24,6 +24,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from jaxverify.sdp.exported import stored_call
+
 EIG_RTOL = 1e-13
 """Eigenvalues below this (relative) are dropped from a variable's eigen-decomposition."""
 SMALL_BLOCK = 16
@@ -181,9 +183,10 @@ def schur_complement(terms, Xs, Zs, G: np.ndarray, lp_w: np.ndarray, m: int):
     where the factorisation fails); ``terms`` from :func:`kernel_terms`, ``Xs``, ``Zs`` one
     stacked ``(g, k, k)`` array per group (``Zs`` None: ``Zs = Xs``, fewer products), G dense
     ``(n_lp, m)``, ``lp_w`` the weights of its rows. One jit-compiled XLA computation per
-    problem layout, in float64."""
+    problem layout, in float64 (kept as a stored export, :mod:`jaxverify.sdp.exported`)."""
     with jax.enable_x64(True):
-        M, L = _schur_jit(terms, Xs, Zs, G, lp_w, m)
+        M, L = stored_call(functools.partial(_schur_jit, m=m), (terms, Xs, Zs, G, lp_w),
+                             ("jaxverify.sdp.schur._schur_jit", m))
         return np.array(M), np.array(L)
 
 

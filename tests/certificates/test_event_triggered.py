@@ -11,6 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxverify.certificates.theorem1 import (
     Theorem1Structure, decision_shapes, theorem1_blocks, theorem1_lmis,
@@ -193,6 +195,27 @@ def test_lemma1_sector_qc_85(setup):
         close(qc, 2.0 * np.sum(gamma * (sigma * dp - dm) * (dm - rho * dp)))
         assert qc >= -1e-15
         assert sq(b["G3"] @ ze, bad) < 0
+
+
+@given(st.integers(0, 10_000), st.booleans())
+@settings(max_examples=30, deadline=None)
+def test_dnn_term_is_G3_T_M_DNN_G3(seed, per_neuron):
+    """dnn_term (the form (ma1) uses) equals G3^T M_DNN G3 with M_DNN of (dnnqc) as written,
+    for scalar and per-neuron sectors; a wrong sector differs."""
+    from jaxverify.certificates.structure import dnn_term, m_dnn
+
+    rng = np.random.default_rng(seed)
+    a, nbar = int(rng.integers(1, 7)), int(rng.integers(2, 9))
+    G3 = rng.standard_normal((2 * a, nbar))
+    rho = rng.uniform(0.0, 1.0, a) if per_neuron else float(rng.uniform(0.0, 1.0))
+    sigma = rng.uniform(1.0, 2.0, a) if per_neuron else float(rng.uniform(1.0, 2.0))
+    gamma = rng.uniform(0.0, 3.0, a)
+    with jax.enable_x64(True):
+        want = _np(G3.T @ m_dnn(rho, sigma, gamma, a) @ G3)
+        got = _np(dnn_term(jnp.asarray(G3), rho, sigma, gamma, a))
+        other = _np(dnn_term(jnp.asarray(G3), np.asarray(rho) + 0.5, sigma, gamma, a))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * (1 + np.abs(want).max()))
+    assert np.abs(other - want).max() > 1e-6 * (1 + np.abs(want).max())
 
 
 @window

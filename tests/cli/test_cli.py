@@ -89,6 +89,23 @@ def test_compilation_cache_can_be_turned_off(monkeypatch):
     assert jax.config.jax_compilation_cache_dir == before
 
 
+def test_the_command_exits_fast_with_its_code_and_all_its_output(tmp_path, paper_weights_dir):
+    """``python -m jaxverify`` (the console script's entry: main, then os._exit): piped stdout
+    complete, the JSON written, exit code 0; a usage error's line on stderr and code 2."""
+    from tests.helpers import script_env
+
+    js = tmp_path / "runs.json"
+    argv = [sys.executable, "-m", "jaxverify", "simulate", "--vartheta", "4,2", "--steps",
+            "50", "--weights", str(paper_weights_dir), "--json", str(js)]
+    done = subprocess.run(argv, capture_output=True, text=True, env=script_env(), timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.rstrip().endswith(f"wrote {js}"), done.stdout
+    assert [r["vartheta"] for r in json.loads(js.read_text())] == [4, 2]
+    bad = subprocess.run(argv[:4] + ["--steps", "-3"], capture_output=True, text=True,
+                         env=script_env(), timeout=300)
+    assert bad.returncode == EXIT_USAGE and "--steps" in bad.stderr, bad.stderr
+
+
 def test_compilation_cache_goes_where_the_environment_says(monkeypatch, tmp_path):
     import jax
 
