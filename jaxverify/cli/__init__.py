@@ -89,7 +89,7 @@ def entry() -> None:
     teardown where nothing is left to tear down (no Ray, no thread but this one).
 
     That teardown (JAX's ``clean_up`` and the collection of every module's objects) took
-    1.0-1.3 s after a one-shot ``certify`` on the 2-core machine, longer than the float64 check.
+    0.8-1.2 s after a one-shot ``certify`` on the 2-core machine, longer than the float64 check.
     Every output is written and closed before :func:`main` returns; here stdout, stderr and
     the logging handlers are flushed before ``os._exit``. An exception leaves as usual.
     """
