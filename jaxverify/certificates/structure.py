@@ -204,16 +204,24 @@ def check_profile(profile: str) -> None:
         raise SettingError(f"expected profile in {PROFILES}, got {profile!r}")
 
 
-def m_dnn(rho, sigma, gamma, a: int):
-    """M_DNN of Lemma 1 (dnnqc): ``[M_s, -I; -M_r, I]^T [0, M_g; M_g, 0] [M_s, -I; -M_r, I]``.
-
-    ``rho``, ``sigma``: scalars or ``(a,)``; ``gamma``: ``(a,)`` (a decision variable).
-    """
+def _dnn_sector(rho, sigma, gamma, a: int):
+    """``rho``, ``sigma`` (scalars or ``(a,)``) and ``gamma`` as ``(a,)`` arrays."""
     rho = jnp.broadcast_to(jnp.asarray(rho), (a,))
     sigma = jnp.broadcast_to(jnp.asarray(sigma), (a,))
     gamma = jnp.asarray(gamma)
     if gamma.shape != (a,):
         raise ShapeError(f"expected gamma of shape {(a,)}, got {tuple(gamma.shape)}")
+    return rho, sigma, gamma
+
+
+def m_dnn(rho, sigma, gamma, a: int):
+    """M_DNN of Lemma 1 (dnnqc): ``[M_s, -I; -M_r, I]^T [0, M_g; M_g, 0] [M_s, -I; -M_r, I]``.
+
+    ``rho``, ``sigma``: scalars or ``(a,)``; ``gamma``: ``(a,)`` (a decision variable). The
+    LMIs use :func:`dnn_term`, the same ``G3^T M_DNN G3`` without forming this matrix; the
+    tests check one against the other and (85) with this one.
+    """
+    rho, sigma, gamma = _dnn_sector(rho, sigma, gamma, a)
     eye = jnp.eye(a)
     U = jnp.block([[jnp.diag(sigma), -eye], [-jnp.diag(rho), eye]])
     Mg = jnp.diag(gamma)
@@ -225,11 +233,7 @@ def dnn_term(G3, rho, sigma, gamma, a: int):
     """``G3^T M_DNN G3`` with ``M_DNN`` of :func:`m_dnn`, as ``C^T Mg D + D^T Mg C`` (``C =
     [M_s, -I] G3``, ``D = [-M_r, I] G3``, ``Mg = diag(gamma)``): the same matrix, without the
     ``2a x 2a`` products, whose tangents dominated the linearisation of (ma1)."""
-    rho = jnp.broadcast_to(jnp.asarray(rho), (a,))
-    sigma = jnp.broadcast_to(jnp.asarray(sigma), (a,))
-    gamma = jnp.asarray(gamma)
-    if gamma.shape != (a,):
-        raise ShapeError(f"expected gamma of shape {(a,)}, got {tuple(gamma.shape)}")
+    rho, sigma, gamma = _dnn_sector(rho, sigma, gamma, a)
     top, bottom = G3[:a], G3[a:]  # v-rows and w-rows of the stacked (v, w) selector
     C = sigma[:, None] * top - bottom  # [M_s, -I] G3
     D = bottom - rho[:, None] * top  # [-M_r, I] G3

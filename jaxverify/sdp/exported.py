@@ -67,11 +67,19 @@ def _covered(obj: Any) -> bool:
 
 def key(identity: Any, args: tuple) -> str | None:
     """The store's key of ``identity`` called on ``args``, or None where it is not stable."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return _key(identity, _arrays(leaves), tree)
+
+
+def _arrays(leaves: list) -> list:
+    """Leaves as arrays: JAX arrays as they are, numbers and NumPy data as NumPy arrays."""
+    return [x if isinstance(x, jax.Array) else np.asarray(x) for x in leaves]
+
+
+def _key(identity: Any, leaves: list, tree: Any) -> str | None:
     if not _covered(identity):
         return None
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    avals = [(np.shape(x), (x.dtype if hasattr(x, "dtype") else np.asarray(x).dtype).name)
-             for x in leaves]
+    avals = [(x.shape, x.dtype.name) for x in leaves]
     text = repr((FORMAT, fingerprint(), jax.default_backend(), bool(jax.config.jax_enable_x64),
                  identity, str(tree), avals))
     if " at 0x" in text or "..." in text:  # an object's address, numpy's elision
@@ -108,12 +116,14 @@ def stored_call(jitted: Callable, args: tuple, identity: Any) -> Any:
     own dtypes (Python floats as float64 under x64).
     """
     where = store()
-    name = None if where is None else key(identity, args)
+    if where is None:
+        return jitted(*args)
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    leaves = _arrays(leaves)
+    name = _key(identity, leaves, tree)
     if name is None:
         return jitted(*args)
     path = where / f"{name}.bin"
-    leaves, tree = jax.tree_util.tree_flatten(args)
-    leaves = [x if isinstance(x, jax.Array) else np.asarray(x) for x in leaves]
     try:
         fn = _read(path)
     except Exception:  # missing, truncated, or from another version: export it (again)
