@@ -120,10 +120,15 @@ def main(argv=None) -> int:
         "start": dataclasses.asdict(start), "trained": dataclasses.asdict(trained),
         "training_log": log, "certificate_imitation": cert0.to_json_dict(),
         "certificate": cert.to_json_dict(), **result, "validation": report.to_json_dict(),
-        "pareto": [dataclasses.asdict(pt) for pt in points],
-        "pareto_front": [dataclasses.asdict(pt) for pt in front], "seconds": clock.seconds,
+        "pareto": [_row(pt) for pt in points],
+        "pareto_front": [_row(pt) for pt in front], "seconds": clock.seconds,
         "quick": q})
     return 0 if report.survived else 1
+
+
+def _row(point) -> dict:
+    """A Pareto point without its certificate (result.json holds the final one)."""
+    return {k: v for k, v in dataclasses.asdict(point).items() if k != "certificate"}
 
 
 if __name__ == "__main__":

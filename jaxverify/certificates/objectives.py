@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -118,16 +119,25 @@ def logdet_mm(problem: Problem, options: SolverOptions | None = None, *,
         The best verified result (largest volume; the trace solution if no step improves it, or
         the failed trace solve) with ``objective = log det P_1``, and one record per solve.
     """
+    best, history, _ = _logdet_mm(problem, options, max_iter, rtol, None)
+    return best, history
+
+
+def _logdet_mm(problem: Problem, options: SolverOptions | None, max_iter: int, rtol: float,
+               next_problem: Callable[[Problem, SolveResult], Problem] | None):
+    """:func:`logdet_mm`; with ``next_problem``, each step solves ``next_problem(problem of the
+    best result, best result)`` instead of ``problem`` (a problem that the best result is
+    feasible for, so the volume still never shrinks). Also returns the best result's problem."""
     if not (isinstance(max_iter, int) and max_iter >= 0):
         raise SettingError(f"expected logdet max_iter an integer >= 0, got {max_iter!r}")
     if not (isinstance(rtol, (int, float)) and rtol > 0):
         raise SettingError(f"expected logdet rtol > 0, got {rtol!r}")
     n = problem.n
     options = default_options(options)
-    best = minimise_weighted_trace(problem, options)
+    best, best_problem = minimise_weighted_trace(problem, options), problem
     history = [_record(0, best, n)]
     if not best.verified:
-        return best, history
+        return best, history, best_problem
     first_logdet = best_logdet = _logdet(_p1(best, n))
     for step in range(1, max_iter + 1):
         P1 = _p1(best, n)
@@ -135,7 +145,8 @@ def logdet_mm(problem: Problem, options: SolverOptions | None = None, *,
             W = np.linalg.inv(P1)
         except np.linalg.LinAlgError:
             break
-        result = minimise_weighted_trace(problem, options, 0.5 * (W + W.T))
+        step_problem = best_problem if next_problem is None else next_problem(best_problem, best)
+        result = minimise_weighted_trace(step_problem, options, 0.5 * (W + W.T))
         history.append(_record(step, result, n))
         if not result.verified:
             break
@@ -144,29 +155,34 @@ def logdet_mm(problem: Problem, options: SolverOptions | None = None, *,
         if not value < best_logdet:
             break  # no progress: MM cannot increase log det beyond solver tolerance
         change = (best_logdet - value) / max(1.0, abs(best_logdet))
-        best, best_logdet = result, value
+        best, best_logdet, best_problem = result, value, step_problem
         if change < rtol:
             break
     assert best_logdet <= first_logdet, "log det P1 increased: the volume shrank"
-    return dataclasses.replace(best, objective=best_logdet), history
+    return dataclasses.replace(best, objective=best_logdet), history, best_problem
 
 
 def solve_problem(problem: Problem, objective: str = "trace",
                   options: SolverOptions | None = None, *,
                   logdet_max_iter: int = LOGDET_MAX_ITER,
-                  logdet_rtol: float = LOGDET_RTOL) -> Certificate:
+                  logdet_rtol: float = LOGDET_RTOL,
+                  next_problem: Callable[[Problem, SolveResult], Problem] | None = None,
+                  ) -> Certificate:
     """Solves an assembled problem for ``objective`` and returns its :class:`Certificate`.
 
     ``timings`` sum over all solves (``"solves"`` counts them); for ``"logdet"``,
     ``solver["mm_history"]`` lists every step. ``options`` default:
-    ``SolverOptions()``.
+    ``SolverOptions()``. ``next_problem`` (``"logdet"`` only): the problem of each
+    majorization step from the last accepted one and its result (:func:`_logdet_mm`; the
+    generalized saturation moves its ``b0`` there); the certificate carries the settings of the
+    problem its point solves.
     """
     options = default_options(options)
     if objective == "trace":
         result, history = minimise_weighted_trace(problem, options), None
     elif objective == "logdet":
-        result, history = logdet_mm(problem, options, max_iter=logdet_max_iter,
-                                    rtol=logdet_rtol)
+        result, history, problem = _logdet_mm(problem, options, logdet_max_iter, logdet_rtol,
+                                              next_problem)
     else:
         raise SettingError(f"expected objective 'trace' or 'logdet', got {objective!r}")
     solver = dict(result.solver)

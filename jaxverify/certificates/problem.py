@@ -79,7 +79,12 @@ def xi_ratio_lmis(xi_ratio: Any) -> list[LMI]:
     if xi_ratio is None:
         return []
     c = check_real("xi_ratio", xi_ratio, lo=0.0, strict_lo=True)
-    return [LMI("xi_ratio", lambda v: v["Xi1"] - c * v["Xi2"], False, ">=0")]
+    return [LMI("xi_ratio", _xi_ratio, False, ">=0", args=c)]
+
+
+def _xi_ratio(v, c):
+    """``Xi_1 - c Xi_2`` (:func:`xi_ratio_lmis`)."""
+    return v["Xi1"] - c * v["Xi2"]
 
 
 def check_radii(value: Any) -> float | np.ndarray:

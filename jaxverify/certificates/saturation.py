@@ -155,6 +155,14 @@ def next_b0(variables: Any, settings: Any, u_max: float) -> np.ndarray:
     return np.maximum(b, 1e-12)
 
 
+def check_rounds(rounds: Any) -> int:
+    """``saturation_rounds`` as an integer in ``[1, MAX_ROUNDS]``, else :class:`SettingError`."""
+    rounds = int(rounds)
+    if not 1 <= rounds <= MAX_ROUNDS:
+        raise SettingError(f"expected saturation_rounds in [1, {MAX_ROUNDS}], got {rounds}")
+    return rounds
+
+
 def solve_rounds(solve_at: Callable[[Any], Any], u_max: float, b0: Any = None, *,
                  rounds: int = ROUNDS, rtol: float = ROUNDS_RTOL):
     """The convex-concave procedure of (gs3): ``solve_at(b0)`` (a certificate), then again at
@@ -167,9 +175,7 @@ def solve_rounds(solve_at: Callable[[Any], Any], u_max: float, b0: Any = None, *
         ``solver["saturation_rounds"]`` listing every round (``b0``, status, objective) and its
         ``timings`` summed over all of them.
     """
-    rounds = int(rounds)
-    if not 1 <= rounds <= MAX_ROUNDS:
-        raise SettingError(f"expected saturation_rounds in [1, {MAX_ROUNDS}], got {rounds}")
+    rounds = check_rounds(rounds)
     history, certs = [], []
 
     def run(point):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -100,6 +101,22 @@ def final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop=No
                       _NoStop() if stop is None else stop, executor)
 
 
+def _pareto_rows(points, out: Path) -> list[dict]:
+    """``pareto.json``'s rows: each point without its certificate, which goes to
+    ``pareto/<eps1>_<eps2>_<xi_ratio>.json`` (named in the row's ``certificate``)."""
+    rows = []
+    for p in points:
+        row = dataclasses.asdict(p)
+        doc = row.pop("certificate")
+        if doc is not None:
+            name = f"pareto/eps1_{p.eps1:.6g}_eps2_{p.eps2:.6g}_xi_{p.xi_ratio}.json"
+            (out / "pareto").mkdir(exist_ok=True)
+            write_json_atomic(out / name, doc)
+            row["certificate"] = name
+        rows.append(row)
+    return rows
+
+
 def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
            executor=None) -> bool:
     import jax
@@ -141,6 +158,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     with stop.deferred():
         for name in FINAL_OUTPUTS:
             (out / name).unlink(missing_ok=True)
+        shutil.rmtree(out / "pareto", ignore_errors=True)  # the sweep's certificates
         save_weights_atomic(net, out / "weights")
         save_weights_atomic(net, out / "weights.npz")
     cert_settings = dataclasses.replace(cert_settings, delta_rho=start)  # searched, if it was
@@ -186,10 +204,11 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     stop.check()
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
                           xi_ratios=cfg["pareto_xi_ratios"], key=key,
+                          weights_path=out / "weights",
                           progress=lambda done, total: stop.check(), executor=executor)
     front = pareto_front(points)
-    write_json_atomic(out / "pareto.json", {"points": [dataclasses.asdict(p) for p in points],
-                                            "front": [dataclasses.asdict(p) for p in front]})
+    write_json_atomic(out / "pareto.json", {"points": _pareto_rows(points, out),
+                                            "front": _pareto_rows(front, out)})
     save_figure(plot_pareto(points, front), out / "pareto.png")
     if records:
         save_figure(plot_training(records), out / "training.png")

@@ -218,7 +218,10 @@ def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
             # jac is symmetric in its first two axes: row i k + j is row i + k j (order F)
             compiled.append(CompiledLMI(lmi, f0, sp.csc_matrix(jac.reshape(k * k, m))))
         c, c0 = None, 0.0
-        if objective is not None:
+        if isinstance(objective, TraceObjective):  # one compiled linearisation for every weight
+            f0, jac = _linearise_cached(objective.as_lmi(spec), spec)
+            c, c0 = jac[0, 0], float(f0[0, 0])
+        elif objective is not None:
             obj = lambda d: jnp.asarray(objective(spec.unpack(d)))  # noqa: E731
             if _out_shape(obj, m) != ():
                 raise ShapeError(f"expected the objective to return a scalar, "
@@ -228,8 +231,46 @@ def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
     return CompiledProblem(spec, tuple(compiled), c, c0)
 
 
-def trace_objective(name: str, weight: Any | None = None) -> Callable[[Vars], jax.Array]:
+@dataclasses.dataclass(frozen=True)
+class _WeightedTrace:
+    """``trace(weight @ vars[name])`` as a 1 x 1 matrix, the weight its ``args``."""
+
+    name: str
+
+    def __call__(self, v: Vars, weight: jax.Array) -> jax.Array:
+        return jnp.reshape(jnp.trace(weight @ v[self.name]), (1, 1))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TraceObjective:
+    """The objective ``trace(weight @ vars[name])`` (``trace(vars[name])`` if weight is None);
+    :func:`compile_problem` linearises it once per variable layout for every ``weight`` (the
+    steps of a log det majorization each have their own)."""
+
+    name: str
+    weight: Any | None = None
+
+    def __call__(self, v: Vars) -> jax.Array:
+        return jnp.trace(v[self.name] if self.weight is None
+                         else jnp.asarray(self.weight) @ v[self.name])
+
+    def as_lmi(self, spec: VariableSpec) -> LMI:
+        """The objective as a 1 x 1 :class:`LMI` with ``args`` (the weight)."""
+        if self.name not in spec.names:
+            raise SettingError(f"expected the objective's variable {self.name!r} in "
+                               f"{list(spec.names)}")
+        shape = jax.eval_shape(lambda d: spec.unpack(d)[self.name],
+                               jax.ShapeDtypeStruct((spec.size,), jnp.float64)).shape
+        if len(shape) != 2 or (self.weight is None and shape[0] != shape[1]):
+            raise ShapeError(f"expected the objective's variable {self.name!r} a square matrix, "
+                             f"got shape {shape}")
+        weight = np.eye(shape[0]) if self.weight is None else np.asarray(self.weight, np.float64)
+        if weight.shape != (shape[1], shape[0]):
+            raise ShapeError(f"expected the objective's weight of shape {(shape[1], shape[0])}, "
+                             f"got {weight.shape}")
+        return LMI("the objective", _WeightedTrace(self.name), False, args=weight)
+
+
+def trace_objective(name: str, weight: Any | None = None) -> TraceObjective:
     """Objective ``trace(weight @ vars[name])``, or ``trace(vars[name])`` if weight is None."""
-    def objective(v: Vars) -> jax.Array:
-        return jnp.trace(v[name] if weight is None else jnp.asarray(weight) @ v[name])
-    return objective
+    return TraceObjective(name, weight)

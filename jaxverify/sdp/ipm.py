@@ -51,7 +51,7 @@ import scipy.sparse as sp
 
 from jaxverify.errors import SettingError
 from jaxverify.sdp._blas import blas_threads
-from jaxverify.sdp.schur import factor, group_blocks, kernel_terms, schur_complement
+from jaxverify.sdp.schur import factor, group_blocks, kernel_terms, lp_terms, schur_complement
 
 RANK_RTOL = 1e-12
 """Relative tolerance (on the Gram matrix, i.e. squared) of the dependent-column test."""
@@ -300,7 +300,7 @@ def _solve(c, blocks_data, G, h, options: IPMOptions) -> IPMResult:
     cs = cs / c_scale
     n_lp = 0 if G is None else G.shape[0]
     terms = [kernel_terms(gr) for gr in groups]
-    G_dense = np.zeros((0, m)) if G is None else G.toarray()
+    lp = lp_terms(np.zeros((0, m)) if G is None else G)
     nu = sum(gr.f0.shape[0] * gr.f0.shape[1] for gr in groups) + n_lp
     norm_c = 1.0 + np.linalg.norm(cs)
     norm_f = 1.0 + np.sqrt(sum(np.sum(gr.f0 ** 2) for gr in groups) + np.sum(h ** 2))
@@ -353,7 +353,7 @@ def _solve(c, blocks_data, G, h, options: IPMOptions) -> IPMResult:
         try:
             scal = scaling(Xs, Ss)
             lp_w = x / s if n_lp else np.zeros(0)
-            M, L = schur_complement(terms, *scal.schur_args, G_dense, lp_w, m)
+            M, L = schur_complement(terms, *scal.schur_args, lp, lp_w, m)
             chol = factor(M, L)
 
             def direction(sigma, corr):

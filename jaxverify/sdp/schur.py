@@ -2,7 +2,8 @@
 
 For PSD blocks ``S_b = F_b0 + mat(A_b y)`` and a pair of symmetric positive definite matrices
 ``(X_b, Z_b)`` per block (HKM: the dual iterate and ``S_b^-1``; Nesterov-Todd: the scaling
-point ``W_b`` twice), ``M_ij = sum_b tr(A_bi X_b A_bj Z_b) + (G^T diag(w) G)_ij``.
+point ``W_b`` twice), ``M_ij = sum_b tr(A_bi X_b A_bj Z_b) + (G^T diag(w) G)_ij``
+(:func:`lp_terms`: rows of G with a single entry add to the diagonal).
 
 Forming M is the bulk of an iteration. A variable whose coefficient matrix is
 ``e_p y^T + y e_p^T`` (a *pivot* form) costs ``O(k)``: the free matrices ``N_1, N_2`` of
@@ -163,8 +164,8 @@ def _single_block(t: dict, X: jax.Array, Z: jax.Array | None, M: jax.Array) -> j
 
 
 @functools.partial(jax.jit, static_argnames=("m",))
-def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
-    M = jnp.zeros((m, m), dtype=G.dtype)
+def _schur_jit(terms, Xs, Zs, lp, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
+    M = jnp.zeros((m, m), dtype=lp_w.dtype)
     for t, X, Z in zip(terms, Xs, Xs if Zs is None else Zs):
         D, A = t["dense"], t["A_dense"]
         if D.size:
@@ -173,21 +174,42 @@ def _schur_jit(terms, Xs, Zs, G, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
                                                  @ XAZ.reshape(D.size, -1).T)
         if t["pivots"].size or t["V"].shape[1]:
             M = _single_block(t, X[0], None if Zs is None else Z[0], M)
-    M = M + G.T @ (lp_w[:, None] * G)
     M = 0.5 * (M + M.T)
+    if lp["rows"].size:  # rows with one entry: G^T diag(w) G is diagonal there
+        M = M.at[lp["cols"], lp["cols"]].add(lp_w[lp["rows"]] * lp["vals"] ** 2)
+    if lp["G"].shape[0]:
+        w = lp_w[lp["other"]]
+        M = M + lp["G"].T @ (w[:, None] * lp["G"])
     return M, jnp.linalg.cholesky(M)
 
 
-def schur_complement(terms, Xs, Zs, G: np.ndarray, lp_w: np.ndarray, m: int):
+def lp_terms(G) -> dict:
+    """The rows of ``h + G y >= 0`` (``(n_lp, m)``, sparse or dense) as :func:`schur_complement`
+    takes them: those with one nonzero entry (sign-bounded variables, 1 x 1 LMIs of one
+    variable) as ``rows``, ``cols``, ``vals``, which add ``w_r G_rj^2`` to ``M_jj`` instead of a
+    dense ``G^T diag(w) G`` product (80 MFlop per iteration at the paper's size); the ``other``
+    rows dense (``G``)."""
+    G = sp.csr_matrix(G, dtype=np.float64)
+    G.eliminate_zeros()
+    single = np.diff(G.indptr) == 1
+    rows, other = np.flatnonzero(single), np.flatnonzero(~single)
+    with jax.enable_x64(True):
+        return {k: jnp.asarray(v) for k, v in dict(
+            rows=rows, cols=G.indices[G.indptr[rows]], vals=G.data[G.indptr[rows]],
+            other=other, G=G[other].toarray()).items()}
+
+
+def schur_complement(terms, Xs, Zs, lp: dict, lp_w: np.ndarray, m: int):
     """The Schur complement M (m x m) of the module docstring and its Cholesky factor (NaN
     where the factorisation fails); ``terms`` from :func:`kernel_terms`, ``Xs``, ``Zs`` one
-    stacked ``(g, k, k)`` array per group (``Zs`` None: ``Zs = Xs``, fewer products), G dense
-    ``(n_lp, m)``, ``lp_w`` the weights of its rows. One jit-compiled XLA computation per
-    problem layout, in float64 (kept as a stored export, :mod:`jaxverify.sdp.exported`)."""
+    stacked ``(g, k, k)`` array per group (``Zs`` None: ``Zs = Xs``, fewer products), ``lp``
+    the rows of G (:func:`lp_terms`), ``lp_w`` their weights. One jit-compiled XLA computation
+    per problem layout, in float64 (kept as a stored export, :mod:`jaxverify.sdp.exported`).
+    M and L are read-only views of XLA's buffers."""
     with jax.enable_x64(True):
-        M, L = stored_call(functools.partial(_schur_jit, m=m), (terms, Xs, Zs, G, lp_w),
-                             ("jaxverify.sdp.schur._schur_jit", m))
-        return np.array(M), np.array(L)
+        M, L = stored_call(functools.partial(_schur_jit, m=m), (terms, Xs, Zs, lp, lp_w),
+                           ("jaxverify.sdp.schur._schur_jit", m))
+        return np.asarray(M), np.asarray(L)
 
 
 def kernel_terms(gr: Group) -> dict:

@@ -4,8 +4,10 @@ certificate, and the Pareto front of the two over an outer sweep of the trigger'
 
 The transmissions do not reach the certificate's gradient (they count discrete events), so the
 trade-off is an outer sweep: for each ``(eps scale, xi_ratio)`` the final weights are certified
-from scratch (:func:`certify`) and the certificate's own trigger is simulated from states inside
-and on the boundary of its ellipse, at every check interval of its range.
+from scratch (:func:`certify`, with the final certificate's objective, so that the sweep's point
+at the trained settings is the final certificate) and the certificate's own trigger is simulated
+from states inside and on the boundary of its ellipse, at every check interval of its range.
+Each point keeps its certificate (``ParetoPoint.certificate``), for ``jaxverify validate``.
 """
 
 from __future__ import annotations
@@ -97,7 +99,8 @@ def transmissions(cert: Certificate, net: Network, *, key, states: int = 64,
 @dataclasses.dataclass(frozen=True)
 class ParetoPoint:
     """One trigger setting of the sweep: its settings, area and transmissions (None when the
-    certificate failed; then ``status`` says why)."""
+    certificate failed; then ``status`` says why), and the certificate itself
+    (:meth:`~jaxverify.certificates.result.Certificate.to_json_dict`; None if it failed)."""
 
     eps1: float
     eps2: float
@@ -106,35 +109,39 @@ class ParetoPoint:
     area: float | None
     transmissions: float | None
     fraction_of_checks: float | None
+    certificate: dict | None = None
 
 
 def _sweep_member(net: Network, cert: CertificateSettings, options, states: int, key,
-                  member: tuple[int, float, float | None]) -> ParetoPoint:
+                  objective: str, weights_path, member: tuple[int, float, float | None]
+                  ) -> ParetoPoint:
     """Member ``(i, eps scale, xi_ratio)`` of :func:`pareto_sweep`, wherever it runs."""
     i, scale, ratio = member
     setting = dataclasses.replace(cert, eps1=min(1.0, cert.eps1 * scale),
                                   eps2=min(1.0, cert.eps2 * scale), xi_ratio=ratio)
-    c = certify(net, setting, objective="trace", options=options)
+    c = certify(net, setting, objective=objective, options=options, weights_path=weights_path)
     if not c.verified:
         return ParetoPoint(setting.eps1, setting.eps2, ratio, c.status.value, None, None, None)
     t = transmissions(c, net, key=jax.random.fold_in(key, i), states=states)
     return ParetoPoint(setting.eps1, setting.eps2, ratio, c.status.value, c.ellipsoid.area,
-                       t["mean"], t["fraction_of_checks"])
+                       t["mean"], t["fraction_of_checks"], c.to_json_dict())
 
 
 def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequence[float],
                  xi_ratios: Sequence[float | None], key, states: int = 64,
-                 options: SolverOptions | None = None,
-                 progress: Callable[[int, int], None] | None = None,
+                 objective: str = "logdet", options: SolverOptions | None = None,
+                 weights_path=None, progress: Callable[[int, int], None] | None = None,
                  executor=None) -> list[ParetoPoint]:
     """Every ``(eps scale, xi_ratio)``: ``eps1, eps2`` of ``cert`` times the scale (capped at
-    1), certified from scratch and simulated (:func:`transmissions`, member ``i``'s states
-    from ``fold_in(key, i)``). ``executor``: where the members run (:mod:`jaxverify.executor`;
-    None: here, one after the other); the points come back in the sweep's order, the same
-    whatever the executor; ``progress(done, total)`` after each."""
+    1), certified from scratch for ``objective`` (that of the final certificate, :func:`certify`;
+    ``weights_path`` recorded in each) and simulated (:func:`transmissions`, member ``i``'s
+    states from ``fold_in(key, i)``). ``executor``: where the members run
+    (:mod:`jaxverify.executor`; None: here, one after the other); the points come back in the
+    sweep's order, the same whatever the executor; ``progress(done, total)`` after each."""
     members = [(i, s, r) for i, (s, r) in enumerate((s, r) for s in eps_scales
                                                     for r in xi_ratios)]
-    task = functools.partial(_sweep_member, net, cert, options, states, key)
+    task = functools.partial(_sweep_member, net, cert, options, states, key, objective,
+                             weights_path)
     rows = []
     for point in (LocalExecutor() if executor is None else executor).map(task, members):
         rows.append(point)

@@ -92,6 +92,30 @@ def test_generalized_certifies_where_the_local_sector_cannot(certs):
     assert min(r["objective"] for r in rounds if r["status"] == "verified") == cert.objective
 
 
+def test_logdet_moves_b0_and_the_ellipse_together(net):
+    """"logdet": one majorization over log det and b0 at once; every solve listed with its b0,
+    the volume never shrinks, the certificate records the b0 of its own step, re-checks, and is
+    no smaller than the trace-objective rounds' ellipse at the same settings. At delta_rho 2
+    (b0 binds there; at WIDE the first step is already the optimum)."""
+    with jax.enable_x64(True):
+        loop = pendulum(profile="sound", with_sector=True)
+        cert, trace = (certify_event_triggered(loop, net, delta_rho=2.0, saturation="generalized",
+                                               objective=objective, **ETC)
+                       for objective in ("logdet", "trace"))
+    assert cert.verified and cert.sound, cert.message
+    rounds, steps = cert.solver["saturation_rounds"], cert.solver["mm_history"]
+    assert len(rounds) == len(steps) == cert.timings["solves"] >= 3
+    assert len({tuple(np.ravel(r["b0"])) for r in rounds}) >= 3  # b0 moved at each step
+    accepted = [steps[0]["logdet_P1"]] + [h["logdet_P1"] for h in steps[1:] if h["accepted"]]
+    assert all(b < a for a, b in zip(accepted, accepted[1:]))
+    assert cert.objective == pytest.approx(accepted[-1], abs=0.0)
+    best = next(r for r in rounds if r["objective"] == cert.objective)
+    assert np.ravel(cert.settings["saturation_b0"]).tolist() == np.ravel(best["b0"]).tolist()
+    doc = cert.to_json_dict()
+    assert check_certificate(Certificate.from_json_dict(doc), net, doc=doc).ok
+    assert cert.ellipsoid.area >= trace.ellipsoid.area
+
+
 def test_the_premise_gs2_holds_at_sampled_held_states(certs, net):
     """At states of the ellipse inside the region: |sat_a v - sat_G x| <= tau u_max, and with
     it (gs1): 2 (v - sat v)(tau sat v - sat_a v + sat_G x) >= 0."""

@@ -89,7 +89,7 @@ def test_schur_complement_equals_its_definition():
     group = schur.make_group([np.eye(k)], [A])
     assert group.pivots.size >= 4 and group.V.shape[1] >= 1  # both fast paths are exercised
     m = len(cols)
-    no_lp = (np.zeros((0, m)), np.zeros(0))
+    no_lp = (schur.lp_terms(np.zeros((0, m))), np.zeros(0))
     M, L = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]], *no_lp, m)
     ref = np.array([[np.trace(ai @ X @ aj @ Z) for aj in cols] for ai in cols])
     np.testing.assert_allclose(M, _sym(ref), atol=1e-12 * np.max(np.abs(ref)))
@@ -101,7 +101,11 @@ def test_schur_complement_equals_its_definition():
     M2, _ = schur.schur_complement([schur.kernel_terms(stacked)], [np.stack([X, X])], [np.stack([Z, Z])], *no_lp, m)
     np.testing.assert_allclose(M2, 10.0 * _sym(ref), atol=1e-11 * np.max(np.abs(ref)))
     G, w = np.random.default_rng(2).standard_normal((3, m)), np.array([1.0, 2.0, 0.5])
-    M3, L3 = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]], G, w, m)
+    G[1, 1:] = 0.0  # rows of one entry (two on one column) go to the diagonal, the rest dense
+    G = np.vstack([G, 3.0 * np.eye(m)[[2]], -0.5 * np.eye(m)[[0]]])
+    w = np.concatenate([w, [0.7, 1.3]])
+    M3, L3 = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]],
+                                    schur.lp_terms(G), w, m)
     np.testing.assert_allclose(M3 - M, G.T @ np.diag(w) @ G, atol=1e-12 * np.max(np.abs(ref)))
     np.testing.assert_allclose(L3 @ L3.T, M3, atol=1e-12 * np.max(np.abs(ref)))
 
@@ -157,7 +161,7 @@ def test_schur_complement_with_one_matrix_is_the_symmetric_case():
     B = np.random.default_rng(3).standard_normal((k, k))
     W = B @ B.T / k + np.eye(k)
     terms = [schur.kernel_terms(schur.make_group([np.eye(k)], [A]))]
-    no_lp = (np.zeros((0, len(cols))), np.zeros(0))
+    no_lp = (schur.lp_terms(np.zeros((0, len(cols)))), np.zeros(0))
     both, _ = schur.schur_complement(terms, [W[None]], [W[None]], *no_lp, len(cols))
     one, _ = schur.schur_complement(terms, [W[None]], None, *no_lp, len(cols))
     np.testing.assert_allclose(one, both, atol=1e-12 * np.max(np.abs(both)))

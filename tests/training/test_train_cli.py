@@ -48,6 +48,17 @@ def test_quick_training_grows_the_certified_area(quick_run, capsys):
         assert (out / name).exists(), name
     code, text, _ = run_cli(capsys, "check", str(out / "certificate.json"))
     assert code == 0, text
+    # the sweep certifies with the final certificate's objective: its point at the trained
+    # trigger is the final certificate; each point's certificate is kept and re-checks
+    points = json.loads((out / "pareto.json").read_text())["points"]
+    final = json.loads((out / "certificate.json").read_text())
+    same = [p for p in points if p["eps1"] == summary["trained"]["eps1"]
+            and p["xi_ratio"] == final["settings"]["xi_ratio"]]
+    assert len(same) == 1 and same[0]["area"] == pytest.approx(trained["area"], rel=1e-9)
+    for p in points:
+        if p["status"] == "verified":
+            code, text, _ = run_cli(capsys, "check", str(out / p["certificate"]))
+            assert code == 0, text
 
 
 def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, monkeypatch,
