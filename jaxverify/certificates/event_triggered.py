@@ -23,7 +23,7 @@ from jaxverify.certificates.problem import (
 from jaxverify.certificates.objectives import LOGDET_MAX_ITER, solve_problem
 from jaxverify.certificates.saturation import (
     B0_START, B0_STARTS, ROUNDS as SAT_ROUNDS, check_rounds, generalized_sector_lmis, next_b0,
-    solve_rounds,
+    solve_rounds, summed_timings,
 )
 from jaxverify.certificates.theorem1 import Ma1, Theorem1Structure, decision_shapes
 from jaxverify.certificates.validity import GAP_INTERSAMPLE, validity_lmis
@@ -162,26 +162,22 @@ def certify_event_triggered(
     """
     options = default_options(options)
 
-    def solve_at(b0):
-        problem = build_event_triggered(
+    def build_at(b0):
+        return build_event_triggered(
             loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma, vartheta_min=vartheta_min,
             vartheta_max=vartheta_max, eps1=eps1, eps2=eps2, mu=mu, g=g, profile=profile,
             objective=objective, options=options, saturation=saturation, sectors=sectors,
             bounds=bounds, weights_path=weights_path, xi_ratio=xi_ratio, saturation_b0=b0)
-        return solve_problem(problem, objective, options)
+
+    def solve_at(b0):
+        return solve_problem(build_at(b0), objective, options)
 
     with jax.enable_x64(True):
         if saturation != "generalized" or net.u_max is None:
             return solve_at(saturation_b0)
         if objective == "logdet":
-            return _generalized_logdet(
-                lambda b0: build_event_triggered(
-                    loop, net, delta_rho=delta_rho, delta_sigma=delta_sigma,
-                    vartheta_min=vartheta_min, vartheta_max=vartheta_max, eps1=eps1, eps2=eps2,
-                    mu=mu, g=g, profile=profile, objective=objective, options=options,
-                    saturation=saturation, sectors=sectors, bounds=bounds,
-                    weights_path=weights_path, xi_ratio=xi_ratio, saturation_b0=b0),
-                options, float(net.u_max), saturation_b0, saturation_rounds)
+            return _generalized_logdet(build_at, options, float(net.u_max), saturation_b0,
+                                       saturation_rounds)
         return solve_rounds(solve_at, float(net.u_max), saturation_b0,
                             rounds=saturation_rounds)
 
@@ -217,8 +213,5 @@ def _generalized_logdet(build_at, options, u_max: float, b0, rounds: int):
                     for i, h in enumerate(steps)]
         if cert.verified:
             break
-    timings = {key: float(sum(c.timings.get(key, 0.0) for c in certs))
-               for key in ("build_s", "solve_s", "check_s")}
-    timings["solves"] = int(sum(c.timings["solves"] for c in certs))
     return dataclasses.replace(cert, solver={**cert.solver, "saturation_rounds": history},
-                               timings=timings)
+                               timings=summed_timings(certs))

@@ -199,8 +199,13 @@ def solve_rounds(solve_at: Callable[[Any], Any], u_max: float, b0: Any = None, *
             best = cert
         if not improved:
             break
+    solver = {**best.solver, "saturation_rounds": history}
+    return dataclasses.replace(best, solver=solver, timings=summed_timings(certs))
+
+
+def summed_timings(certs) -> dict:
+    """Build, solve and check seconds and the number of solves, summed over ``certs``."""
     timings = {key: float(sum(c.timings.get(key, 0.0) for c in certs))
                for key in ("build_s", "solve_s", "check_s")}
     timings["solves"] = int(sum(c.timings.get("solves", 1) for c in certs))
-    solver = {**best.solver, "saturation_rounds": history}
-    return dataclasses.replace(best, solver=solver, timings=timings)
+    return timings

@@ -101,10 +101,11 @@ def final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop=No
                       _NoStop() if stop is None else stop, executor)
 
 
-def _pareto_rows(points, out: Path) -> list[dict]:
-    """``pareto.json``'s rows: each point without its certificate, which goes to
-    ``pareto/<eps1>_<eps2>_<xi_ratio>.json`` (named in the row's ``certificate``)."""
-    rows = []
+def _pareto_json(points, front, out: Path) -> dict:
+    """``pareto.json``: each point without its certificate, which goes (once) to
+    ``pareto/eps1_<eps1>_eps2_<eps2>_xi_<xi_ratio>.json``, named in the row's ``certificate``;
+    the front's rows are the same rows."""
+    rows = {}
     for p in points:
         row = dataclasses.asdict(p)
         doc = row.pop("certificate")
@@ -113,8 +114,8 @@ def _pareto_rows(points, out: Path) -> list[dict]:
             (out / "pareto").mkdir(exist_ok=True)
             write_json_atomic(out / name, doc)
             row["certificate"] = name
-        rows.append(row)
-    return rows
+        rows[id(p)] = row
+    return {"points": [rows[id(p)] for p in points], "front": [rows[id(p)] for p in front]}
 
 
 def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
@@ -207,8 +208,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
                           weights_path=out / "weights",
                           progress=lambda done, total: stop.check(), executor=executor)
     front = pareto_front(points)
-    write_json_atomic(out / "pareto.json", {"points": _pareto_rows(points, out),
-                                            "front": _pareto_rows(front, out)})
+    write_json_atomic(out / "pareto.json", _pareto_json(points, front, out))
     save_figure(plot_pareto(points, front), out / "pareto.png")
     if records:
         save_figure(plot_training(records), out / "training.png")
