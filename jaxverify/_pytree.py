@@ -1,4 +1,4 @@
-"""Frozen dataclasses registered as JAX pytrees.
+"""Frozen dataclasses registered as JAX pytrees, and arrays for their fields.
 
 Array fields are pytree leaves; fields made with :func:`static_field` (sizes, names, flags)
 are static metadata, part of the jit cache key.
@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 
 def static_field(**kwargs):
@@ -30,3 +32,20 @@ def has_shape(value) -> bool:
 def is_concrete(value) -> bool:
     """True for arrays whose values can be inspected (not tracers, not placeholders)."""
     return has_shape(value) and not isinstance(value, jax.core.Tracer)
+
+
+def as_array(x, dtype=None):
+    """``jnp.asarray(x, dtype)``, except that concrete data (NumPy arrays, numbers, nested
+    lists of them) goes to the device by ``jax.device_put``: in a new process ``jnp.asarray``
+    compiles a small XLA program for every shape it meets (10-20 ms each, most of the setup of
+    a one-shot command such as ``jaxverify certify``). JAX arrays and tracers pass through
+    ``jnp.asarray``. The dtype is canonicalised as ``jnp.asarray`` does (float32 unless x64)."""
+    if isinstance(x, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(x, dtype)
+    try:
+        data = np.asarray(x, dtype)
+    except jax.errors.TracerArrayConversionError:  # a list holding a tracer
+        return jnp.asarray(x, dtype)
+    if data.dtype == object:
+        return jnp.asarray(x, dtype)
+    return jax.device_put(data)

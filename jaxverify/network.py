@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import has_shape, is_concrete, pytree_dataclass, static_field
+from jaxverify._pytree import as_array, has_shape, is_concrete, pytree_dataclass, static_field
 from jaxverify.activations import get_activation
 from jaxverify.errors import SettingError, ShapeError, WeightsError
 
@@ -111,11 +111,11 @@ def network_from_weights(
     u_max: float | None = None,
 ) -> Network:
     """Build a :class:`Network` from a list of weight matrices (biases default to zero)."""
-    weights = tuple(jnp.asarray(w) for w in weights)
+    weights = tuple(as_array(w) for w in weights)
     if biases is None:
-        biases = tuple(jnp.zeros(w.shape[0], dtype=w.dtype) for w in weights)
+        biases = tuple(as_array(np.zeros(w.shape[0], dtype=w.dtype)) for w in weights)
     else:
-        biases = tuple(jnp.asarray(b) for b in biases)
+        biases = tuple(as_array(b) for b in biases)
     return Network(weights=weights, biases=biases, activation=activation, u_max=u_max)
 
 

@@ -39,9 +39,9 @@ import math
 import tomllib
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
+from jaxverify._pytree import as_array
 from jaxverify.errors import CertificateFormatError, JaxVerifyError, SettingError
 from jaxverify.nonlinearities import NONLINEARITIES, Nonlinearity
 from jaxverify.systems import (
@@ -189,8 +189,8 @@ def _filter(doc, where: str) -> IQCFilter:
     for key, shape in (("B", (psi, 1)), ("F", (psi, 1)), ("D", (kappa, 1)), ("G", (kappa, 1))):
         mats[key] = _matrix(doc, key, where, *shape, table=table)
     try:
-        return IQCFilter(**{f"{k}_Phi": jnp.asarray(mats[k]) for k in "ABFCDG"},
-                         M_Theta=jnp.asarray(mats["M"]), blocks=(kappa,), names=(name,))
+        return IQCFilter(**{f"{k}_Phi": as_array(mats[k]) for k in "ABFCDG"},
+                         M_Theta=as_array(mats["M"]), blocks=(kappa,), names=(name,))
     except JaxVerifyError as exc:
         raise SettingError(f"{where}: {table}: {exc}") from None
 
@@ -268,11 +268,11 @@ def parse_system(text: str, where: str = "system file") -> SystemFile:
                            f"{iqcs!r}")
     filters = tables["iqc"].get("filter", [])
     filters = tuple(_filter(f, where) for f in (filters if isinstance(filters, list) else [filters]))
-    zero = jnp.zeros((1, 1))
+    zero = as_array(np.zeros((1, 1)))
     try:
         # |nu| <= min(-LO, HI): the symmetric range inside the given one, which the LMIs need
-        plant = Plant(A_Gamma=jnp.asarray(A), B_Gamma=jnp.asarray(B), F_Gamma=jnp.asarray(F),
-                      C_Gamma=jnp.asarray(C), D_Gamma=jnp.zeros((1, B.shape[1])), G_Gamma=zero,
+        plant = Plant(A_Gamma=as_array(A), B_Gamma=as_array(B), F_Gamma=as_array(F),
+                      C_Gamma=as_array(C), D_Gamma=as_array(np.zeros((1, B.shape[1]))), G_Gamma=zero,
                       theta=theta, nu_bound=min(-lo, hi))
         spec = SystemFile(str(doc.get("name", "system")), text, plant, tuple(iqcs), float(Ts),
                           filters, str(doc.get("description", "")), str(doc.get("source", "")))

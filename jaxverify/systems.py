@@ -11,10 +11,11 @@ import dataclasses
 import hashlib
 from typing import Any, Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import has_shape, is_concrete, pytree_dataclass, static_field
+from jaxverify._pytree import as_array, has_shape, is_concrete, pytree_dataclass, static_field
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.nonlinearities import X_MINUS_SIN_X, nonlinearity_facts
 
@@ -145,13 +146,13 @@ def sector_iqc(lower: float, upper: float, v: int = 1) -> IQCFilter:
         [[-2.0 * lower * upper * eye, (lower + upper) * eye], [(lower + upper) * eye, -2.0 * eye]]
     )
     return IQCFilter(
-        A_Phi=jnp.zeros((0, 0)),
-        B_Phi=jnp.zeros((0, v)),
-        F_Phi=jnp.zeros((0, v)),
-        C_Phi=jnp.zeros((2 * v, 0)),
-        D_Phi=jnp.asarray(np.vstack([eye, np.zeros((v, v))])),
-        G_Phi=jnp.asarray(np.vstack([np.zeros((v, v)), eye])),
-        M_Theta=jnp.asarray(M),
+        A_Phi=as_array(np.zeros((0, 0))),
+        B_Phi=as_array(np.zeros((0, v))),
+        F_Phi=as_array(np.zeros((0, v))),
+        C_Phi=as_array(np.zeros((2 * v, 0))),
+        D_Phi=as_array(np.vstack([eye, np.zeros((v, v))])),
+        G_Phi=as_array(np.vstack([np.zeros((v, v)), eye])),
+        M_Theta=as_array(M),
         blocks=(2 * v,),
         names=("sector",),
     )
@@ -167,13 +168,13 @@ def off_by_one_iqc(l_s: float, m_s: float = 0.0) -> IQCFilter:
     if m_s > l_s:
         raise SettingError(f"expected slope bounds m_s <= l_s, got m_s = {m_s}, l_s = {l_s}")
     return IQCFilter(
-        A_Phi=jnp.zeros((1, 1)),
-        B_Phi=jnp.asarray([[-l_s]]),
-        F_Phi=jnp.asarray([[1.0]]),
-        C_Phi=jnp.asarray([[1.0], [0.0]]),
-        D_Phi=jnp.asarray([[l_s], [-m_s]]),
-        G_Phi=jnp.asarray([[-1.0], [1.0]]),
-        M_Theta=jnp.asarray([[0.0, 1.0], [1.0, 0.0]]),
+        A_Phi=as_array(np.zeros((1, 1))),
+        B_Phi=as_array([[-l_s]]),
+        F_Phi=as_array([[1.0]]),
+        C_Phi=as_array([[1.0], [0.0]]),
+        D_Phi=as_array([[l_s], [-m_s]]),
+        G_Phi=as_array([[-1.0], [1.0]]),
+        M_Theta=as_array([[0.0, 1.0], [1.0, 0.0]]),
         blocks=(2,),
         names=("off_by_one",),
     )
@@ -192,10 +193,10 @@ def combine_iqcs(*filters: IQCFilter) -> IQCFilter:
         for mat in mats:
             out[i : i + mat.shape[0], j : j + mat.shape[1]] = np.asarray(mat)
             i, j = i + mat.shape[0], j + mat.shape[1]
-        return jnp.asarray(out)
+        return as_array(out)
 
     def stack(mats):
-        return jnp.asarray(np.vstack([np.asarray(m) for m in mats]))
+        return as_array(np.vstack([np.asarray(m) for m in mats]))
 
     return IQCFilter(
         A_Phi=blockdiag([f.A_Phi for f in filters]),
@@ -258,14 +259,10 @@ class Loop:
         return self.plant.n + self.iqc.psi
 
 
-def augment(plant: Plant, iqc: IQCFilter, system: SystemRecord | None = None) -> Loop:
-    """Build the augmented system (aug) from the plant (sys) and the filter (fil); ``system``
-    records where they came from (see :class:`SystemRecord`)."""
-    if iqc.B_Phi.shape[1] != plant.v or iqc.F_Phi.shape[1] != plant.w:
-        raise ShapeError(
-            f"expected an IQC filter for nu in R^{plant.v}, omega in R^{plant.w}; got B_Phi "
-            f"{tuple(iqc.B_Phi.shape)}, F_Phi {tuple(iqc.F_Phi.shape)}"
-        )
+@jax.jit
+def _augmented(plant: Plant, iqc: IQCFilter):
+    """The matrices of (aug), as one compiled program (not ten eager operations, each compiled
+    on first use in a new process)."""
     n, psi = plant.n, iqc.psi
     A = jnp.block(  # (aug)
         [
@@ -281,6 +278,18 @@ def augment(plant: Plant, iqc: IQCFilter, system: SystemRecord | None = None) ->
     )
     C = jnp.hstack([iqc.D_Phi @ plant.C_Gamma, iqc.C_Phi])
     D = jnp.hstack([iqc.D_Phi @ plant.D_Gamma, iqc.D_Phi @ plant.G_Gamma + iqc.G_Phi])
+    return A, B, C, D
+
+
+def augment(plant: Plant, iqc: IQCFilter, system: SystemRecord | None = None) -> Loop:
+    """Build the augmented system (aug) from the plant (sys) and the filter (fil); ``system``
+    records where they came from (see :class:`SystemRecord`)."""
+    if iqc.B_Phi.shape[1] != plant.v or iqc.F_Phi.shape[1] != plant.w:
+        raise ShapeError(
+            f"expected an IQC filter for nu in R^{plant.v}, omega in R^{plant.w}; got B_Phi "
+            f"{tuple(iqc.B_Phi.shape)}, F_Phi {tuple(iqc.F_Phi.shape)}"
+        )
+    A, B, C, D = _augmented(plant, iqc)
     return Loop(A=A, B=B, C=C, D=D, plant=plant, iqc=iqc, system=system)
 
 
@@ -362,12 +371,12 @@ def pendulum_plant(
             raise SettingError(f"expected pendulum {name} > 0, got {value}")
     c = Ts / (m * l**2)
     return Plant(
-        A_Gamma=jnp.asarray([[1.0, Ts], [Ts * g / l, 1.0 - mu * c]]),
-        B_Gamma=jnp.asarray([[0.0], [c]]),
-        F_Gamma=jnp.asarray([[0.0], [-Ts * g / l]]),
-        C_Gamma=jnp.asarray([[1.0, 0.0]]),
-        D_Gamma=jnp.zeros((1, 1)),
-        G_Gamma=jnp.zeros((1, 1)),
+        A_Gamma=as_array([[1.0, Ts], [Ts * g / l, 1.0 - mu * c]]),
+        B_Gamma=as_array([[0.0], [c]]),
+        F_Gamma=as_array([[0.0], [-Ts * g / l]]),
+        C_Gamma=as_array([[1.0, 0.0]]),
+        D_Gamma=as_array(np.zeros((1, 1))),
+        G_Gamma=as_array(np.zeros((1, 1))),
         theta=X_MINUS_SIN_X,
         nu_bound=float(phi),
     )

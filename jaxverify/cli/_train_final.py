@@ -101,21 +101,17 @@ def final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop=No
                       _NoStop() if stop is None else stop, executor)
 
 
-def _pareto_json(points, front, out: Path) -> dict:
-    """``pareto.json``: each point without its certificate, which goes (once) to
-    ``pareto/eps1_<eps1>_eps2_<eps2>_xi_<xi_ratio>.json``, named in the row's ``certificate``;
-    the front's rows are the same rows."""
-    rows = {}
-    for p in points:
-        row = dataclasses.asdict(p)
-        doc = row.pop("certificate")
-        if doc is not None:
-            name = f"pareto/eps1_{p.eps1:.6g}_eps2_{p.eps2:.6g}_xi_{p.xi_ratio}.json"
-            (out / "pareto").mkdir(exist_ok=True)
-            write_json_atomic(out / name, doc)
-            row["certificate"] = name
-        rows[id(p)] = row
-    return {"points": [rows[id(p)] for p in points], "front": [rows[id(p)] for p in front]}
+def _pareto_row(point, out: Path) -> dict:
+    """A point's row of ``pareto.json``, without its certificate, which goes (once) to
+    ``pareto/eps1_<eps1>_eps2_<eps2>_xi_<xi_ratio>.json``, named in the row's ``certificate``."""
+    row = dataclasses.asdict(point)
+    doc = row.pop("certificate")
+    if doc is not None:
+        name = f"pareto/eps1_{point.eps1:.6g}_eps2_{point.eps2:.6g}_xi_{point.xi_ratio}.json"
+        (out / "pareto").mkdir(exist_ok=True)
+        write_json_atomic(out / name, doc)
+        row["certificate"] = name
+    return row
 
 
 def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
@@ -203,12 +199,22 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     if cert0.verified:
         sent0 = transmissions(cert0, imitation, key=key)
     stop.check()
+    pareto_rows = []
+
+    def keep(point) -> None:  # as each point comes: an interrupted sweep keeps the finished ones
+        with stop.deferred():
+            pareto_rows.append(_pareto_row(point, out))
+            write_json_atomic(out / "pareto.json", {"points": pareto_rows, "front": [],
+                                                    "complete": False})
+
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
                           xi_ratios=cfg["pareto_xi_ratios"], key=key,
-                          weights_path=out / "weights",
+                          weights_path=out / "weights", on_point=keep,
                           progress=lambda done, total: stop.check(), executor=executor)
-    front = pareto_front(points)
-    write_json_atomic(out / "pareto.json", _pareto_json(points, front, out))
+    front = pareto_front(points)  # the front's rows are the points' rows
+    write_json_atomic(out / "pareto.json", {
+        "points": pareto_rows, "front": [pareto_rows[next(i for i, q in enumerate(points) if q is p)]
+                                  for p in front], "complete": True})
     save_figure(plot_pareto(points, front), out / "pareto.png")
     if records:
         save_figure(plot_training(records), out / "training.png")

@@ -299,7 +299,7 @@ def _solve(c, blocks_data, G, h, options: IPMOptions) -> IPMResult:
     c_scale = max(1.0, float(np.max(np.abs(cs)))) if m else 1.0
     cs = cs / c_scale
     n_lp = 0 if G is None else G.shape[0]
-    terms = [kernel_terms(gr) for gr in groups]
+    terms = kernel_terms(groups)
     lp = lp_terms(np.zeros((0, m)) if G is None else G)
     nu = sum(gr.f0.shape[0] * gr.f0.shape[1] for gr in groups) + n_lp
     norm_c = 1.0 + np.linalg.norm(cs)

@@ -10,8 +10,10 @@ Forming M is the bulk of an iteration. A variable whose coefficient matrix is
 Theorem 1, most of the variables, are of this form, and their part of M is a few ``K x K``
 gathers and products (:func:`_single_block`). The other variables of a large block enter
 through their eigen-decomposition, those of the small blocks (region, range) densely, stacked
-by size. M and its Cholesky factor are one jit-compiled XLA computation per problem layout
-(float64), in which XLA fuses the gathers and products.
+by size. Large blocks over nearly the same variables (the vartheta blocks, which share N_1 and
+N_2) are put on one layout, so that their parts are summed before they are added into M
+(:func:`share_layout`). M and its Cholesky factor are one jit-compiled XLA computation per
+problem layout (float64), in which XLA fuses the gathers and products.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class Group:
     eig_lam: np.ndarray  # (R,) their eigenvalues
     eig_vars: np.ndarray  # variables in eigen form, increasing
     eig_seg: np.ndarray  # (R,) which of them each eigen term belongs to
+    shared: bool = False  # on the layout of :func:`share_layout`
 
 
 def pivot_forms(A: sp.csc_matrix, k: int):
@@ -108,8 +111,9 @@ def make_group(f0s, As) -> Group:
 
 def group_blocks(blocks) -> tuple[list[Group], list[list[int]]]:
     """The :class:`Group` s of ``blocks`` (``(f0, A)`` pairs): blocks larger than SMALL_BLOCK
-    one by one (pivot forms), smaller ones stacked by size. Also returns, per group, the indices
-    of its blocks in ``blocks``."""
+    one by one (pivot forms), smaller ones stacked by size; the large ones then on one shared
+    layout where that pays (:func:`share_layout`). Also returns, per group, the indices of its
+    blocks in ``blocks``."""
     by_size: dict[int, list] = {}
     out, index = [], []
     for b, (f0, A) in enumerate(blocks):
@@ -121,28 +125,66 @@ def group_blocks(blocks) -> tuple[list[Group], list[list[int]]]:
     for items in by_size.values():
         out.append(make_group([f for _, f, _ in items], [a for _, _, a in items]))
         index.append([b for b, _, _ in items])
-    return out, index
+    return share_layout(out), index
+
+
+def _large(gr: Group) -> bool:
+    return gr.f0.shape[0] == 1 and gr.f0.shape[1] > SMALL_BLOCK
+
+
+def share_layout(groups: list[Group]) -> list[Group]:
+    """The large blocks padded to one layout: every one gets the union of their pivot
+    variables (a pivot term with ``y = 0`` for a variable it lacks) and of their eigen-form
+    variables, so that :func:`schur_complement` sums their parts and adds the sum to M once.
+
+    Theorem 1's vartheta blocks share the free matrices N_1, N_2 (about 680 pivot variables
+    each, 687 in all): four scatter-adds of 680^2 entries into M, most of the Schur
+    complement's time, become one. Done only where the padded work is at most 1.5x the
+    blocks' own (blocks over disjoint variables keep their layouts).
+    """
+    big = [gr for gr in groups if _large(gr)]
+    if len(big) < 2:
+        return groups
+    pu = np.unique(np.concatenate([gr.piv_vars for gr in big]))
+    eu = np.unique(np.concatenate([gr.eig_vars for gr in big]))
+    own = sum(gr.piv_vars.size ** 2 + gr.eig_vars.size ** 2 for gr in big)
+    if len(big) * (pu.size ** 2 + eu.size ** 2) > 1.5 * own:
+        return groups
+    return [_padded(gr, pu, eu) if _large(gr) else gr for gr in groups]
+
+
+def _padded(gr: Group, pu: np.ndarray, eu: np.ndarray) -> Group:
+    pos = np.searchsorted(pu, gr.piv_vars)
+    pivots = np.zeros(pu.size, dtype=np.int64)
+    pivots[pos] = gr.pivots
+    y_index = np.full(pu.size, gr.Y.shape[1], dtype=np.int64)  # the zero column appended
+    y_index[pos] = gr.y_index
+    return dataclasses.replace(
+        gr, pivots=pivots, y_index=y_index, piv_vars=pu, eig_vars=eu, shared=True,
+        Y=np.concatenate([gr.Y, np.zeros((gr.Y.shape[0], 1))], axis=1),
+        eig_seg=np.searchsorted(eu, gr.eig_vars)[gr.eig_seg])
 
 
 def _eig_sum(T: jax.Array, seg: jax.Array, n: int) -> jax.Array:
     """Sums the columns of T over eigen terms of the same variable (terms -> variables)."""
-    return T if n == T.shape[1] else jax.ops.segment_sum(T.T, seg, n).T
+    return jax.ops.segment_sum(T.T, seg, n).T
 
 
-def _single_block(t: dict, X: jax.Array, Z: jax.Array | None, M: jax.Array) -> jax.Array:
-    """M plus (up to symmetrisation: the caller takes ``(M + M^T) / 2``) the part of one large
-    block, from its pivot terms ``e_p y^T + y e_p^T`` (at most one per variable) and eigen
-    terms ``lam v v^T``, using ``tr(a b^T X c d^T Z) = (b^T X c)(d^T Z a)``; ``Z`` None means
-    ``Z = X`` (the Nesterov-Todd direction: half the products)."""
-    P, j, Y, V, lam = t["pivots"], t["y_index"], t["Y"], t["V"], t["eig_lam"]
-    pv, ev, es = t["piv_vars"], t["eig_vars"], t["eig_seg"]
+def _block_parts(t: dict, X: jax.Array, Z: jax.Array | None, pv_n: int, ev_n: int):
+    """One large block's part of M, up to symmetrisation (the caller takes ``(M + M^T) / 2``),
+    as ``(T, E, C)``, to be added at ``(pv, pv)``, ``(ev, ev)`` and ``(pv, ev)``: from its pivot
+    terms ``e_p y^T + y e_p^T`` (at most one per variable) and eigen terms ``lam v v^T``, using
+    ``tr(a b^T X c d^T Z) = (b^T X c)(d^T Z a)``; ``Z`` None means ``Z = X`` (the
+    Nesterov-Todd direction: half the products). None for a part the block lacks."""
+    P, j, Y, V, lam, es = (t[k] for k in ("pivots", "y_index", "Y", "V", "eig_lam", "eig_seg"))
+    T = E = C = None
     XV = X @ V
     ZV = XV if Z is None else Z @ V
-    if ev.size:
+    if ev_n:
         E = (V.T @ XV) * (V.T @ ZV) * lam[:, None] * lam[None, :]  # (v_t^T X v_u)(v_u^T Z v_t)
-        M = M.at[ev[:, None], ev[None, :]].add(_eig_sum(_eig_sum(E, es, ev.size).T, es, ev.size))
-    if not P.size:
-        return M
+        E = _eig_sum(_eig_sum(E, es, ev_n).T, es, ev_n)
+    if not pv_n:
+        return T, E, C
     XY = X @ Y  # (k, U): Y[:, j] is the y of each pivot term
     # The four terms are W^T + YXY Z_PP + X_PP YZY^T + W with W = XYp * ZYp^T; the caller
     # symmetrises M, so W^T + W may be written 2 W. XLA fuses the gathers and products.
@@ -153,27 +195,52 @@ def _single_block(t: dict, X: jax.Array, Z: jax.Array | None, M: jax.Array) -> j
         ZY = Z @ Y
         T = (2.0 * XY[P][:, j] * ZY[P][:, j].T + (Y.T @ XY)[j][:, j] * Z[P][:, P]
              + X[P][:, P] * (Y.T @ ZY)[j][:, j].T)
-    M = M.at[pv[:, None], pv[None, :]].add(T)
-    if ev.size:
+    if ev_n:
         if Z is None:
             C = 2.0 * (Y.T @ XV)[j] * XV[P] * lam[None, :]
         else:
             C = ((Y.T @ XV)[j] * ZV[P] + XV[P] * (Y.T @ ZV)[j]) * lam[None, :]  # pivot x eigen
-        M = M.at[pv[:, None], ev[None, :]].add(2.0 * _eig_sum(C, es, ev.size))
+        C = 2.0 * _eig_sum(C, es, ev_n)
+    return T, E, C
+
+
+def _add_parts(M: jax.Array, parts, pv: jax.Array, ev: jax.Array) -> jax.Array:
+    T, E, C = parts
+    if T is not None:
+        M = M.at[pv[:, None], pv[None, :]].add(T)
+    if E is not None:
+        M = M.at[ev[:, None], ev[None, :]].add(E)
+    if C is not None:
+        M = M.at[pv[:, None], ev[None, :]].add(C)
     return M
+
+
+def _summed(a, b):
+    return b if a is None else a + b
 
 
 @functools.partial(jax.jit, static_argnames=("m",))
 def _schur_jit(terms, Xs, Zs, lp, lp_w, m: int) -> tuple[jax.Array, jax.Array]:
     M = jnp.zeros((m, m), dtype=lp_w.dtype)
-    for t, X, Z in zip(terms, Xs, Xs if Zs is None else Zs):
+    shared = terms["shared"]
+    total = (None, None, None)  # the shared layout's parts, summed over its blocks
+    for t, X, Z in zip(terms["groups"], Xs, Xs if Zs is None else Zs):
         D, A = t["dense"], t["A_dense"]
         if D.size:
             XAZ = X[None] @ A @ Z[None]  # (|D|, g, k, k)
             M = M.at[D[:, None], D[None, :]].add(A.reshape(D.size, -1)
                                                  @ XAZ.reshape(D.size, -1).T)
-        if t["pivots"].size or t["V"].shape[1]:
-            M = _single_block(t, X[0], None if Zs is None else Z[0], M)
+        own = "piv_vars" in t  # else on the shared layout
+        pv, ev = (t["piv_vars"], t["eig_vars"]) if own else (shared["piv_vars"],
+                                                             shared["eig_vars"])
+        if pv.size or ev.size:
+            parts = _block_parts(t, X[0], None if Zs is None else Z[0], pv.size, ev.size)
+            if own:
+                M = _add_parts(M, parts, pv, ev)
+            else:
+                total = tuple(_summed(a, b) for a, b in zip(total, parts))
+    if shared is not None:
+        M = _add_parts(M, total, shared["piv_vars"], shared["eig_vars"])
     M = 0.5 * (M + M.T)
     if lp["rows"].size:  # rows with one entry: G^T diag(w) G is diagonal there
         M = M.at[lp["cols"], lp["cols"]].add(lp_w[lp["rows"]] * lp["vals"] ** 2)
@@ -193,8 +260,8 @@ def lp_terms(G) -> dict:
     G.eliminate_zeros()
     single = np.diff(G.indptr) == 1
     rows, other = np.flatnonzero(single), np.flatnonzero(~single)
-    with jax.enable_x64(True):
-        return {k: jnp.asarray(v) for k, v in dict(
+    with jax.enable_x64(True):  # device_put: no per-shape compilation, as jnp.asarray has
+        return {k: jax.device_put(v) for k, v in dict(
             rows=rows, cols=G.indices[G.indptr[rows]], vals=G.data[G.indptr[rows]],
             other=other, G=G[other].toarray()).items()}
 
@@ -212,13 +279,22 @@ def schur_complement(terms, Xs, Zs, lp: dict, lp_w: np.ndarray, m: int):
         return np.asarray(M), np.asarray(L)
 
 
-def kernel_terms(gr: Group) -> dict:
-    """The arrays of a group that :func:`schur_complement` uses, as JAX arrays."""
-    with jax.enable_x64(True):
-        return {k: jnp.asarray(v) for k, v in dict(
-            dense=gr.dense, A_dense=gr.A_dense, pivots=gr.pivots, y_index=gr.y_index, Y=gr.Y,
-            piv_vars=gr.piv_vars, V=gr.V, eig_lam=gr.eig_lam, eig_vars=gr.eig_vars,
-            eig_seg=gr.eig_seg).items()}
+def kernel_terms(groups: list[Group]) -> dict:
+    """The arrays of ``groups`` that :func:`schur_complement` uses, as JAX arrays: one dict per
+    group (without the variable lists of the groups on the shared layout,
+    :func:`share_layout`) and that layout's lists (None if no group is on it)."""
+    def arrays(gr: Group) -> dict:
+        fields = dict(dense=gr.dense, A_dense=gr.A_dense, pivots=gr.pivots, y_index=gr.y_index,
+                      Y=gr.Y, V=gr.V, eig_lam=gr.eig_lam, eig_seg=gr.eig_seg)
+        if not gr.shared:
+            fields.update(piv_vars=gr.piv_vars, eig_vars=gr.eig_vars)
+        return {k: jax.device_put(v) for k, v in fields.items()}
+
+    on = [gr for gr in groups if gr.shared]
+    with jax.enable_x64(True):  # device_put: no per-shape compilation, as jnp.asarray has
+        return {"groups": [arrays(gr) for gr in groups],
+                "shared": {"piv_vars": jax.device_put(on[0].piv_vars),
+                           "eig_vars": jax.device_put(on[0].eig_vars)} if on else None}
 
 
 def factor(M: np.ndarray, L: np.ndarray):

@@ -47,7 +47,6 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxverify.errors import SettingError, SolverError
@@ -169,7 +168,8 @@ def check_point(spec: VariableSpec, lmis: Sequence[LMI], d: Any,
     """Evaluates every LMI (direct JAX call) and variable bound at ``d`` in float64 NumPy."""
     margins, var_margins, failed = {}, {}, []
     with jax.enable_x64(True):
-        values = spec.unpack(jnp.asarray(np.asarray(d, dtype=np.float64)))
+        # one compiled program (cached per layout), not an eager gather per variable
+        values = jitted(spec.unpack)(np.asarray(d, dtype=np.float64))
         for lmi in lmis:
             value = lmi.value(values) if lmi.args is None else jitted(lmi.fn)(values, lmi.args)
             eig, roundoff = _spectrum(np.asarray(value, dtype=np.float64))
@@ -322,7 +322,7 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
     x = np.asarray(point, dtype=np.float64)
     check = check_point(spec, lmis, x, options)
     with jax.enable_x64(True):
-        values = spec.unpack(jnp.asarray(x))
+        values = jitted(spec.unpack)(x)
         obj = None if objective is None else float(objective(values))
     variables = {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
     timings["check_s"] = time.perf_counter() - t2

@@ -131,13 +131,16 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
                  xi_ratios: Sequence[float | None], key, states: int = 64,
                  objective: str = "logdet", options: SolverOptions | None = None,
                  weights_path=None, progress: Callable[[int, int], None] | None = None,
+                 on_point: Callable[[ParetoPoint], None] | None = None,
                  executor=None) -> list[ParetoPoint]:
     """Every ``(eps scale, xi_ratio)``: ``eps1, eps2`` of ``cert`` times the scale (capped at
     1), certified from scratch for ``objective`` (that of the final certificate, :func:`certify`;
     ``weights_path`` recorded in each) and simulated (:func:`transmissions`, member ``i``'s
     states from ``fold_in(key, i)``). ``executor``: where the members run
     (:mod:`jaxverify.executor`; None: here, one after the other); the points come back in the
-    sweep's order, the same whatever the executor; ``progress(done, total)`` after each."""
+    sweep's order, the same whatever the executor; ``on_point(point)``, then ``progress(done,
+    total)`` after each (``train`` keeps each point as it comes, so that an interrupted sweep
+    keeps the finished ones)."""
     members = [(i, s, r) for i, (s, r) in enumerate((s, r) for s in eps_scales
                                                     for r in xi_ratios)]
     task = functools.partial(_sweep_member, net, cert, options, states, key, objective,
@@ -145,6 +148,8 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
     rows = []
     for point in (LocalExecutor() if executor is None else executor).map(task, members):
         rows.append(point)
+        if on_point is not None:
+            on_point(point)
         if progress is not None:
             progress(len(rows), len(members))
     return rows

@@ -45,7 +45,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from jaxverify._progress import progress_line
 from jaxverify.errors import SettingError, ShapeError
@@ -123,9 +122,17 @@ def _batch_scores(thetas, vts, which, loop, net, trigger, ctx, LinvT, steps, kin
     return jax.lax.map(group, (thetas, vts))
 
 
+def _adam(lr):
+    """Adam with NaN gradients zeroed. optax is imported here, not with the package: it is
+    0.07-0.09 s of the start of every command, most of which never falsify."""
+    import optax
+
+    return optax.chain(optax.zero_nans(), optax.adam(lr))
+
+
 def _opt_step(thetas, opt_state, best, best_thetas, lr, vts, which, loop, net, trigger, ctx,
               LinvT, steps, kind, names):
-    opt = optax.chain(optax.zero_nans(), optax.adam(lr))
+    opt = _adam(lr)
 
     def loss(th):
         s = _batch_scores(th, vts, which, loop, net, trigger, ctx, LinvT, steps, kind, names)
@@ -136,7 +143,7 @@ def _opt_step(thetas, opt_state, best, best_thetas, lr, vts, which, loop, net, t
     best = jnp.where(better, s, best)
     best_thetas = jnp.where(better[..., None], thetas, best_thetas)
     updates, opt_state = opt.update(grads, opt_state, thetas)
-    return optax.apply_updates(thetas, updates), opt_state, best, best_thetas
+    return thetas + updates, opt_state, best, best_thetas  # optax.apply_updates on one array
 
 
 _opt_step_jit = jax.jit(_opt_step, static_argnames=("steps", "kind", "names"))
@@ -167,7 +174,7 @@ def _search_group(spec: _SearchSpec, line, item):
     g, vt, thetas0 = item
     thetas = jnp.asarray(thetas0, spec.dtype)[None]
     vts = jnp.asarray([vt], jnp.int32)
-    opt_state = optax.chain(optax.zero_nans(), optax.adam(spec.learning_rate)).init(thetas)
+    opt_state = _adam(spec.learning_rate).init(thetas)
     best = jnp.full(thetas.shape[:2], -jnp.inf, spec.dtype)
     best_thetas = thetas
     lr = jnp.asarray(spec.learning_rate, spec.dtype)

@@ -90,7 +90,7 @@ def test_schur_complement_equals_its_definition():
     assert group.pivots.size >= 4 and group.V.shape[1] >= 1  # both fast paths are exercised
     m = len(cols)
     no_lp = (schur.lp_terms(np.zeros((0, m))), np.zeros(0))
-    M, L = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]], *no_lp, m)
+    M, L = schur.schur_complement(schur.kernel_terms([group]), [X[None]], [Z[None]], *no_lp, m)
     ref = np.array([[np.trace(ai @ X @ aj @ Z) for aj in cols] for ai in cols])
     np.testing.assert_allclose(M, _sym(ref), atol=1e-12 * np.max(np.abs(ref)))
     assert not np.isfinite(L).all()  # the zero column makes M singular: JAX gives NaN ...
@@ -98,16 +98,63 @@ def test_schur_complement_equals_its_definition():
     Lr = np.tril(Lr)  # (cho_factor leaves the other triangle unset)
     np.testing.assert_allclose(Lr @ Lr.T, M, atol=1e-10 * np.max(np.abs(ref)))
     stacked = schur.make_group([np.eye(k), 2 * np.eye(k)], [A, 3.0 * A])  # small blocks, batched
-    M2, _ = schur.schur_complement([schur.kernel_terms(stacked)], [np.stack([X, X])], [np.stack([Z, Z])], *no_lp, m)
+    M2, _ = schur.schur_complement(schur.kernel_terms([stacked]), [np.stack([X, X])], [np.stack([Z, Z])], *no_lp, m)
     np.testing.assert_allclose(M2, 10.0 * _sym(ref), atol=1e-11 * np.max(np.abs(ref)))
     G, w = np.random.default_rng(2).standard_normal((3, m)), np.array([1.0, 2.0, 0.5])
     G[1, 1:] = 0.0  # rows of one entry (two on one column) go to the diagonal, the rest dense
     G = np.vstack([G, 3.0 * np.eye(m)[[2]], -0.5 * np.eye(m)[[0]]])
     w = np.concatenate([w, [0.7, 1.3]])
-    M3, L3 = schur.schur_complement([schur.kernel_terms(group)], [X[None]], [Z[None]],
+    M3, L3 = schur.schur_complement(schur.kernel_terms([group]), [X[None]], [Z[None]],
                                     schur.lp_terms(G), w, m)
     np.testing.assert_allclose(M3 - M, G.T @ np.diag(w) @ G, atol=1e-12 * np.max(np.abs(ref)))
     np.testing.assert_allclose(L3 @ L3.T, M3, atol=1e-12 * np.max(np.abs(ref)))
+
+
+def test_large_blocks_on_one_layout_sum_to_the_definition():
+    """Large blocks over (nearly) the same variables (Theorem 1's vartheta blocks share N_1,
+    N_2) are padded to one layout and their parts added to M once; blocks over disjoint
+    variables keep their own."""
+    k = 20  # > SMALL_BLOCK: pivot and eigen forms
+    (A1, cols1), (A2, cols2) = _mixed_block(k, seed=0), _mixed_block(k, seed=5)
+    m = len(cols1)
+    A2 = A2.tolil()
+    A2[:, 0] = 0.0  # the second block lacks a pivot variable of the first ...
+    A2 = A2.tocsc()
+    cols2[0] = np.zeros((k, k))
+    keep = sp.identity(m, format="csc")[:, [1, 2, 3, 4, 5, 6, 7, 8]]
+    A3 = sp.hstack([sp.csc_matrix((k * k, m)), A1 @ keep]).tocsc()  # ... the third is disjoint
+    cols3 = [np.zeros((k, k))] * m + [cols1[i] for i in range(1, 9)]
+    rng = np.random.default_rng(4)
+    Ws = []
+    for _ in range(4):
+        B = rng.standard_normal((k, k))
+        Ws.append(B @ B.T / k + np.eye(k))
+
+    def reference(blocks):
+        return sum(np.array([[np.trace(ai @ X @ aj @ Z) for aj in cols] for ai in cols])
+                   for X, Z, cols in blocks)
+
+    groups, _ = schur.group_blocks([(np.eye(k), A1), (np.eye(k), A2)])
+    assert all(gr.shared for gr in groups)
+    assert groups[0].piv_vars.tolist() == groups[1].piv_vars.tolist()
+    no_lp = (schur.lp_terms(np.zeros((0, m))), np.zeros(0))
+    M, _ = schur.schur_complement(schur.kernel_terms(groups), [Ws[0][None], Ws[1][None]], None,
+                                  *no_lp, m)
+    ref = reference([(Ws[0], Ws[0], cols1), (Ws[1], Ws[1], cols2)])
+    np.testing.assert_allclose(M, _sym(ref), atol=1e-12 * np.max(np.abs(ref)))
+    Mz, _ = schur.schur_complement(schur.kernel_terms(groups), [Ws[0][None], Ws[1][None]],
+                                   [Ws[2][None], Ws[3][None]], *no_lp, m)  # HKM: X != Z
+    ref_z = reference([(Ws[0], Ws[2], cols1), (Ws[1], Ws[3], cols2)])
+    np.testing.assert_allclose(Mz, _sym(ref_z), atol=1e-12 * np.max(np.abs(ref_z)))
+    apart, _ = schur.group_blocks([(np.eye(k), sp.hstack([A1, sp.csc_matrix((k * k, 8))])),
+                                   (np.eye(k), A3)])
+    assert not any(gr.shared for gr in apart)  # padding would double the work
+    m3 = m + 8
+    no_lp3 = (schur.lp_terms(np.zeros((0, m3))), np.zeros(0))
+    M3, _ = schur.schur_complement(schur.kernel_terms(apart), [Ws[0][None], Ws[2][None]], None,
+                                   *no_lp3, m3)
+    ref3 = reference([(Ws[0], Ws[0], cols1 + [np.zeros((k, k))] * 8), (Ws[2], Ws[2], cols3)])
+    np.testing.assert_allclose(M3, _sym(ref3), atol=1e-12 * np.max(np.abs(ref3)))
 
 
 def test_dependent_variables_are_dropped_not_fatal():
@@ -160,7 +207,7 @@ def test_schur_complement_with_one_matrix_is_the_symmetric_case():
     A, cols = _mixed_block(k)
     B = np.random.default_rng(3).standard_normal((k, k))
     W = B @ B.T / k + np.eye(k)
-    terms = [schur.kernel_terms(schur.make_group([np.eye(k)], [A]))]
+    terms = schur.kernel_terms([schur.make_group([np.eye(k)], [A])])
     no_lp = (schur.lp_terms(np.zeros((0, len(cols)))), np.zeros(0))
     both, _ = schur.schur_complement(terms, [W[None]], [W[None]], *no_lp, len(cols))
     one, _ = schur.schur_complement(terms, [W[None]], None, *no_lp, len(cols))

@@ -24,6 +24,19 @@ def quick_run(tmp_path_factory):
     return code, out
 
 
+def _interrupt_call(monkeypatch, module, name: str, n: int) -> None:
+    """``module.name`` raises KeyboardInterrupt (as a Ctrl-C would) at its ``n``-th call."""
+    real, calls = getattr(module, name), []
+
+    def interrupted(*args, **kw):
+        calls.append(1)
+        if len(calls) == n:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(module, name, interrupted)
+
+
 def _lines(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -69,15 +82,8 @@ def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, m
     for name in ("dataset.npz", "dataset.json"):
         shutil.copy(done / name, out / name)
     shutil.copytree(done / "imitation", out / "imitation")
-    real_step, calls = certified_module._step, []
-
-    def interrupted_step(*args, **kw):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real_step(*args, **kw)
-
-    monkeypatch.setattr(certified_module, "_step", interrupted_step)
+    real_step = certified_module._step
+    _interrupt_call(monkeypatch, certified_module, "_step", 3)
     code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "certified")
     assert code == 130 and "--resume" in err and "Traceback" not in err
     assert json.loads((out / "checkpoint.json").read_text())["step"] == 2
@@ -94,6 +100,26 @@ def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, m
         got, want = log[-1][key], whole[-1][key]
         assert got == (want if isinstance(want, str) or want is None
                        else pytest.approx(want, rel=1e-6)), key
+
+
+def test_ctrl_c_in_the_trigger_sweep_keeps_the_finished_points(quick_run, tmp_path,
+                                                              monkeypatch, capsys):
+    import jaxverify.training.codesign as codesign
+
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    _interrupt_call(monkeypatch, codesign, "_sweep_member", 2)
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final")
+    assert code == 130 and "Traceback" not in err
+    sweep = json.loads((out / "pareto.json").read_text())
+    assert sweep["complete"] is False and len(sweep["points"]) == 1  # the first member's
+    first = json.loads((done / "pareto.json").read_text())
+    assert first["complete"] is True and len(first["points"]) > 1
+    assert sweep["points"][0] == first["points"][0]
+    if sweep["points"][0]["status"] == "verified":
+        code, text, _ = run_cli(capsys, "check", str(out / sweep["points"][0]["certificate"]))
+        assert code == 0, text
 
 
 @pytest.mark.parametrize("argv, config, flag", [
