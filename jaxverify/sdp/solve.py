@@ -41,6 +41,7 @@ Tolerances (fields of :class:`SolverOptions`):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import types
 from collections.abc import Callable, Mapping, Sequence
@@ -163,13 +164,19 @@ def _spectrum(mat: np.ndarray) -> tuple[np.ndarray, float]:
     return eig, mat.shape[0] * _EPS64 * float(np.max(np.abs(eig)))
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _unpacked(spec: VariableSpec, d) -> Vars:
+    """``spec.unpack(d)`` as one compiled program per layout, not an eager gather per variable
+    (each compiled on first use in a new process)."""
+    return spec.unpack(d)
+
+
 def check_point(spec: VariableSpec, lmis: Sequence[LMI], d: Any,
                 options: SolverOptions = SolverOptions()) -> PointCheck:
     """Evaluates every LMI (direct JAX call) and variable bound at ``d`` in float64 NumPy."""
     margins, var_margins, failed = {}, {}, []
     with jax.enable_x64(True):
-        # one compiled program (cached per layout), not an eager gather per variable
-        values = jitted(spec.unpack)(np.asarray(d, dtype=np.float64))
+        values = _unpacked(spec, np.asarray(d, dtype=np.float64))
         for lmi in lmis:
             value = lmi.value(values) if lmi.args is None else jitted(lmi.fn)(values, lmi.args)
             eig, roundoff = _spectrum(np.asarray(value, dtype=np.float64))
@@ -322,7 +329,7 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
     x = np.asarray(point, dtype=np.float64)
     check = check_point(spec, lmis, x, options)
     with jax.enable_x64(True):
-        values = jitted(spec.unpack)(x)
+        values = _unpacked(spec, x)
         obj = None if objective is None else float(objective(values))
     variables = {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
     timings["check_s"] = time.perf_counter() - t2

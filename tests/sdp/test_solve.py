@@ -1,6 +1,7 @@
 """Tests of the generic SDP machinery (specs, affine compiler, solve, a-posteriori check, JSON)."""
 
 import json
+import sys
 
 import cvxpy as cp
 import jax
@@ -416,3 +417,17 @@ def test_ellipsoid_area_volume_contains():
         _ = ball.area
     with pytest.raises(SettingError, match="positive-definite"):
         Ellipsoid(np.diag([1.0, -1.0]))
+
+
+def test_the_check_compiles_its_unpacking_once_per_layout():
+    """Equal variable layouts built anew (every certificate builds its own) share one compiled
+    unpacking: a bound method ``spec.unpack`` as the cache key missed every time (methods
+    compare their ``self`` by identity), and the check recompiled on every solve."""
+    unpacked = sys.modules["jaxverify.sdp.solve"]._unpacked  # jaxverify.sdp.solve: the function
+    with jax.enable_x64(True):
+        specs = [VariableSpec.of(symmetric("P", 3), full("N", 2, 4)) for _ in range(3)]
+        before = unpacked._cache_size()
+        for spec in specs:
+            check = check_point(spec, [], np.arange(spec.size, dtype=float))
+            assert check.ok
+        assert unpacked._cache_size() == before + 1
