@@ -16,8 +16,9 @@ from jaxverify.errors import (
     SettingError, ShapeError, SolverError, UnsoundSettingError, WeightsError,
 )
 from jaxverify.executor import LocalExecutor, RayExecutor, TaskFailure, make_executor
+from jaxverify import network as _network
 from jaxverify.network import (
-    MLP, Network, find_pendulum_weights, forward, load_weights, network_from_flax,
+    Network, find_pendulum_weights, forward, load_weights, network_from_flax,
     network_from_weights, network_sha256, network_to_flax, preactivations, save_weights,
 )
 from jaxverify.plots import plot_pareto, plot_roa, plot_simulation, plot_training, plot_validation
@@ -62,3 +63,10 @@ __all__ = [
     "ValidationReport", "empirical_roa", "falsify", "monte_carlo", "sample_ellipsoid",
     "validate_certificate",
 ]
+
+
+def __getattr__(name: str):
+    """``jaxverify.MLP``: :data:`jaxverify.network.MLP`, whose flax is imported on first use."""
+    if name == "MLP":
+        return _network.MLP
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -8,6 +8,7 @@ Weight files are a directory of ``W1.csv .. Wk.csv`` (+ optional ``b1.csv ..``),
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import re
@@ -16,7 +17,6 @@ import zipfile
 from pathlib import Path
 from typing import Sequence
 
-import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
@@ -142,34 +142,49 @@ def forward(net: Network, x, saturate: bool = True):
     return u
 
 
-class MLP(nn.Module):
-    """Flax MLP of (dnn): ``features = (a_1, ..., a_l, m)``.
-
-    Attributes:
-        features: hidden widths followed by the output size.
-        activation: the hidden activation's name.
-        use_bias: bias-free by default, as in the paper.
-        u_max: optional output saturation.
-    """
-
-    features: Sequence[int]
-    activation: str = "tanh"
-    use_bias: bool = False
-    u_max: float | None = None
-
-    @nn.compact
-    def __call__(self, x):
-        act = get_activation(self.activation).fn
-        for i, width in enumerate(self.features):
-            x = nn.Dense(width, use_bias=self.use_bias, name=f"layer_{i + 1}")(x)
-            if i < len(self.features) - 1:
-                x = act(x)
-        if self.u_max is not None:
-            x = jnp.clip(x, -self.u_max, self.u_max)
-        return x
+def __getattr__(name: str):
+    """``MLP``, the Flax model, made on first use (PEP 562): importing flax is 0.16-0.22 s of
+    the start of every command, and only the Flax model needs it."""
+    if name == "MLP":
+        return _flax_mlp()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def network_from_flax(module: MLP, params) -> Network:
+@functools.cache
+def _flax_mlp() -> type:
+    import flax.linen as nn
+
+    class MLP(nn.Module):
+        """Flax MLP of (dnn): ``features = (a_1, ..., a_l, m)``.
+
+        Attributes:
+            features: hidden widths followed by the output size.
+            activation: the hidden activation's name.
+            use_bias: bias-free by default, as in the paper.
+            u_max: optional output saturation.
+        """
+
+        features: Sequence[int]
+        activation: str = "tanh"
+        use_bias: bool = False
+        u_max: float | None = None
+
+        @nn.compact
+        def __call__(self, x):
+            act = get_activation(self.activation).fn
+            for i, width in enumerate(self.features):
+                x = nn.Dense(width, use_bias=self.use_bias, name=f"layer_{i + 1}")(x)
+                if i < len(self.features) - 1:
+                    x = act(x)
+            if self.u_max is not None:
+                x = jnp.clip(x, -self.u_max, self.u_max)
+            return x
+
+    MLP.__qualname__ = "MLP"  # jaxverify.network.MLP, as pickle and repr look it up
+    return MLP
+
+
+def network_from_flax(module, params) -> Network:
     """Convert a Flax :class:`MLP` and its parameters into a :class:`Network`."""
     params = params.get("params", params)
     weights, biases = [], []
@@ -180,10 +195,10 @@ def network_from_flax(module: MLP, params) -> Network:
     return network_from_weights(weights, biases, module.activation, module.u_max)
 
 
-def network_to_flax(net: Network) -> tuple[MLP, dict]:
+def network_to_flax(net: Network) -> tuple:
     """Convert a :class:`Network` into a Flax :class:`MLP` and its parameters."""
     use_bias = net.has_bias
-    module = MLP(
+    module = _flax_mlp()(
         features=tuple(w.shape[0] for w in net.weights), activation=net.activation,
         use_bias=use_bias, u_max=net.u_max,
     )

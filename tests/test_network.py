@@ -115,3 +115,30 @@ def test_network_is_a_pytree_for_grad(x64):
     grads = jax.grad(lambda nt: forward(nt, x)[0])(net)
     assert grads.weights[0].shape == (3, 2)
     assert np.all(np.isfinite(np.asarray(grads.weights[0])))
+
+
+def test_flax_and_optax_are_imported_only_when_used():
+    """``import jaxverify.cli`` (every command's start) loads neither: flax is 0.16-0.22 s and
+    optax 0.07-0.09 s of it, and only the Flax model, the training and the falsifier need
+    them. ``jaxverify.MLP`` is still the Flax model, made on first use."""
+    import os
+    import pickle
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import jaxverify
+    import jaxverify.network
+
+    root = Path(__file__).resolve().parent.parent
+    code = ("import sys, jaxverify.cli; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'flax', 'optax'}))")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(root), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env=env, cwd=root)
+    assert out.stdout.strip() == "[]"
+    assert jaxverify.MLP is jaxverify.network.MLP and jaxverify.MLP.__qualname__ == "MLP"
+    assert pickle.loads(pickle.dumps(jaxverify.MLP)) is jaxverify.MLP
+    with pytest.raises(AttributeError, match="no attribute 'MLPP'"):
+        jaxverify.MLPP
