@@ -272,7 +272,8 @@ def parse_system(text: str, where: str = "system file") -> SystemFile:
     try:
         # |nu| <= min(-LO, HI): the symmetric range inside the given one, which the LMIs need
         plant = Plant(A_Gamma=as_array(A), B_Gamma=as_array(B), F_Gamma=as_array(F),
-                      C_Gamma=as_array(C), D_Gamma=as_array(np.zeros((1, B.shape[1]))), G_Gamma=zero,
+                      C_Gamma=as_array(C), D_Gamma=as_array(np.zeros((1, B.shape[1]))),
+                      G_Gamma=zero,
                       theta=theta, nu_bound=min(-lo, hi))
         spec = SystemFile(str(doc.get("name", "system")), text, plant, tuple(iqcs), float(Ts),
                           filters, str(doc.get("description", "")), str(doc.get("source", "")))

@@ -199,22 +199,24 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     if cert0.verified:
         sent0 = transmissions(cert0, imitation, key=key)
     stop.check()
-    pareto_rows = []
+    rows_of = {}  # id(point) -> its row: the front's rows are the points' rows
+
+    def write_pareto(front, complete: bool) -> None:
+        write_json_atomic(out / "pareto.json", {"points": list(rows_of.values()),
+                                                "front": [rows_of[id(p)] for p in front],
+                                                "complete": complete})
 
     def keep(point) -> None:  # as each point comes: an interrupted sweep keeps the finished ones
         with stop.deferred():
-            pareto_rows.append(_pareto_row(point, out))
-            write_json_atomic(out / "pareto.json", {"points": pareto_rows, "front": [],
-                                                    "complete": False})
+            rows_of[id(point)] = _pareto_row(point, out)
+            write_pareto([], False)
 
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
                           xi_ratios=cfg["pareto_xi_ratios"], key=key,
                           weights_path=out / "weights", on_point=keep,
                           progress=lambda done, total: stop.check(), executor=executor)
-    front = pareto_front(points)  # the front's rows are the points' rows
-    write_json_atomic(out / "pareto.json", {
-        "points": pareto_rows, "front": [pareto_rows[next(i for i, q in enumerate(points) if q is p)]
-                                  for p in front], "complete": True})
+    front = pareto_front(points)
+    write_pareto(front, True)
     save_figure(plot_pareto(points, front), out / "pareto.png")
     if records:
         save_figure(plot_training(records), out / "training.png")

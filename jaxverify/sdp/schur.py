@@ -8,7 +8,7 @@ point ``W_b`` twice), ``M_ij = sum_b tr(A_bi X_b A_bj Z_b) + (G^T diag(w) G)_ij`
 Forming M is the bulk of an iteration. A variable whose coefficient matrix is
 ``e_p y^T + y e_p^T`` (a *pivot* form) costs ``O(k)``: the free matrices ``N_1, N_2`` of
 Theorem 1, most of the variables, are of this form, and their part of M is a few ``K x K``
-gathers and products (:func:`_single_block`). The other variables of a large block enter
+gathers and products (:func:`_block_parts`). The other variables of a large block enter
 through their eigen-decomposition, those of the small blocks (region, range) densely, stacked
 by size. Large blocks over nearly the same variables (the vartheta blocks, which share N_1 and
 N_2) are put on one layout, so that their parts are summed before they are added into M
