@@ -259,25 +259,16 @@ class Loop:
         return self.plant.n + self.iqc.psi
 
 
-@jax.jit
-def _augmented(plant: Plant, iqc: IQCFilter):
-    """The matrices of (aug), as one compiled program (not ten eager operations, each compiled
-    on first use in a new process)."""
-    n, psi = plant.n, iqc.psi
-    A = jnp.block(  # (aug)
-        [
-            [plant.A_Gamma, jnp.zeros((n, psi))],
-            [iqc.B_Phi @ plant.C_Gamma, iqc.A_Phi],
-        ]
-    )
-    B = jnp.block(
-        [
-            [plant.B_Gamma, plant.F_Gamma],
-            [iqc.B_Phi @ plant.D_Gamma, iqc.B_Phi @ plant.G_Gamma + iqc.F_Phi],
-        ]
-    )
-    C = jnp.hstack([iqc.D_Phi @ plant.C_Gamma, iqc.C_Phi])
-    D = jnp.hstack([iqc.D_Phi @ plant.D_Gamma, iqc.D_Phi @ plant.G_Gamma + iqc.G_Phi])
+def _augmented(xp, plant: Plant, iqc: IQCFilter):
+    """The matrices of (aug) in the array module ``xp``: NumPy for concrete data (no XLA
+    program at all, where each eager jnp operation compiles one in a new process), jnp under a
+    trace."""
+    A_G, B_G, F_G, C_G, D_G, G_G = (xp.asarray(getattr(plant, k + "_Gamma")) for k in "ABFCDG")
+    A_P, B_P, F_P, C_P, D_P, G_P = (xp.asarray(getattr(iqc, k + "_Phi")) for k in "ABFCDG")
+    A = xp.block([[A_G, xp.zeros((plant.n, iqc.psi), A_G.dtype)], [B_P @ C_G, A_P]])  # (aug)
+    B = xp.block([[B_G, F_G], [B_P @ D_G, B_P @ G_G + F_P]])
+    C = xp.hstack([D_P @ C_G, C_P])
+    D = xp.hstack([D_P @ D_G, D_P @ G_G + G_P])
     return A, B, C, D
 
 
@@ -289,7 +280,8 @@ def augment(plant: Plant, iqc: IQCFilter, system: SystemRecord | None = None) ->
             f"expected an IQC filter for nu in R^{plant.v}, omega in R^{plant.w}; got B_Phi "
             f"{tuple(iqc.B_Phi.shape)}, F_Phi {tuple(iqc.F_Phi.shape)}"
         )
-    A, B, C, D = _augmented(plant, iqc)
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((plant, iqc)))
+    A, B, C, D = (as_array(m) for m in _augmented(jnp if traced else np, plant, iqc))
     return Loop(A=A, B=B, C=C, D=D, plant=plant, iqc=iqc, system=system)
 
 

@@ -13,6 +13,7 @@ intersample LMIs, the IQC check) is in :mod:`jaxverify.certificates.validity`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -21,13 +22,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import is_concrete
-from jaxverify.bounds import BOUNDS_METHODS, Interval, network_sectors_jit
+from jaxverify._pytree import as_array, is_concrete
+from jaxverify.bounds import (
+    BOUNDS_METHODS,
+    Interval,
+    NetworkSectors,
+    network_sectors,
+    network_sectors_jit,
+)
 from jaxverify.certificates.structure import PROFILES, LoopStructure
 from jaxverify.certificates.validity import iqc_check
 from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
 from jaxverify.network import network_sha256
 from jaxverify.sdp.compile import LMI
+from jaxverify.sdp.exported import stored_call
 from jaxverify.sdp.solve import SolverOptions, require_solvers
 from jaxverify.sdp.variables import VariableSpec
 
@@ -148,15 +156,16 @@ def check_common(*, delta_rho: Any, delta_sigma: Any, profile: str, objective: s
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class NetworkModel:
-    """The network as the LMIs see it: weights, local sectors, region, input bound.
+    """The network as the LMIs see it: weights, local sectors, region, input bound; NumPy
+    float64 arrays, or JAX arrays while the weights or ``delta_rho`` are traced.
 
     Attributes:
         weights: ``(W_1, ..., W_{l+1})``, plus ``I_m`` when the saturation is modelled as one
             more sector-bounded layer ``m_{l+1} = sat(W_{l+1} m_l)``, ``u = I m_{l+1}``.
         W1: first-layer weights (the region LMIs).
         rho, sigma: local sectors of every modelled neuron (hidden, then saturation).
-        p_bar: first-layer pre-activation bounds (``|W_{1,j} x| <= p_bar_j``); NumPy, or JAX
-            while ``delta_rho`` is traced.
+        p_bar: first-layer pre-activation bounds (``|W_{1,j} x| <= p_bar_j``); JAX only while
+            ``delta_rho`` itself is traced.
         u_bound: bound on the applied ``|u_i|`` when the held state is in the region.
         saturation: ``"modelled"``, ``"ignored"`` or ``"none"`` (the network has no u_max).
         reasons: why these choices do not give a proof (empty when sound).
@@ -164,11 +173,11 @@ class NetworkModel:
     """
 
     weights: tuple
-    W1: jax.Array
-    rho: jax.Array
-    sigma: jax.Array
-    p_bar: np.ndarray
-    u_bound: jax.Array
+    W1: Any
+    rho: Any
+    sigma: Any
+    p_bar: Any
+    u_bound: Any
     saturation: str
     reasons: tuple[str, ...]
     info: dict
@@ -196,6 +205,27 @@ def _facts(x) -> list | None:
     return np.asarray(x, np.float64).tolist() if is_concrete(x) else None
 
 
+@dataclasses.dataclass(frozen=True)
+class _PlainSectors:
+    """:func:`~jaxverify.bounds.network_sectors` from the first-layer box, its result as plain
+    tuples (``((lower, upper) per layer, rho, sigma, output_rho, output_sigma)``): the outputs
+    of a stored export must be (:func:`~jaxverify.sdp.exported.stored_call`)."""
+
+    profile: str
+    bounds: str
+
+    def __call__(self, net: Any, box: Interval) -> tuple:
+        ns = network_sectors(net, box, start="preactivation", radius_rule=self.profile,
+                             bounds=self.bounds)
+        return (tuple((b.lower, b.upper) for b in ns.intervals), ns.rho, ns.sigma,
+                ns.output_rho, ns.output_sigma)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted(plain: _PlainSectors):
+    return jax.jit(plain)
+
+
 def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, profile: str,
                   saturation: str = "model", sectors: tuple[Any, Any] | None = None,
                   bounds: str | None = None) -> NetworkModel:
@@ -208,10 +238,12 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
     Paper profile: ``sigma = delta_sigma`` (default 1) for every hidden neuron, IBP with the
     paper's radius rule, the saturation ignored; each choice is a reason.
 
-    Everything that depends on the weights is jnp: under ``jax.grad`` w.r.t. the weights the
-    model (and every LMI built from it) is differentiable; the checks and facts that need
-    concrete values (``delta_sigma`` against the true sector, the reasons and ``info`` that
-    cite numbers) are then skipped, so a traced model is never a certificate's.
+    Under ``jax.grad`` w.r.t. the weights (or ``delta_rho``) everything that depends on them is
+    jnp, so the model (and every LMI built from it) is differentiable; the checks and facts that
+    need concrete values (``delta_sigma`` against the true sector, the reasons and ``info`` that
+    cite numbers) are then skipped, so a traced model is never a certificate's. With concrete
+    inputs the one jitted bound computation is followed by NumPy: each eager jnp operation
+    would compile a program of its own in a new process (10-15 ms each).
 
     Args:
         sectors: ``(rho, sigma)`` for every modelled neuron, replacing the computed ones (tests,
@@ -231,22 +263,31 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
         raise SettingError("expected a bias-free network (Section 3.2: p* = 0 at x* = 0), "
                            "got non-zero biases")
     a1 = net.widths[0]
-    dtype = jnp.float64  # the LMIs are float64 (callers run this inside jax.enable_x64)
+    dtype = np.float64  # the LMIs are float64 (callers run this inside jax.enable_x64)
     if np.ndim(delta_rho) == 1 and np.shape(delta_rho) != (a1,):
         raise ShapeError(f"expected delta_rho a number or {a1} radii (one per first-layer "
                          f"neuron), got {np.shape(delta_rho)[0]}")
-    radii = jnp.broadcast_to(jnp.asarray(delta_rho, dtype), (a1,))
+    xp = jnp if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((net, delta_rho))) \
+        else np
+    radii = xp.broadcast_to(xp.asarray(delta_rho, dtype), (a1,))
     box = Interval(-radii, radii)
-    ns = network_sectors_jit(net, box, start="preactivation", radius_rule=profile, bounds=bounds)
-    rho_h, sigma_true = ns.rho.astype(dtype), ns.sigma.astype(dtype)
+    if xp is np:  # a stored export where the CLI keeps them (sdp.exported): no trace anew
+        plain = _PlainSectors(profile, bounds)
+        lowers_uppers, *rest = jax.tree.map(np.asarray, stored_call(_jitted(plain), (net, box),
+                                                                    plain))
+        ns = NetworkSectors(tuple(Interval(lo, hi) for lo, hi in lowers_uppers), *rest)
+    else:
+        ns = network_sectors_jit(net, box, start="preactivation", radius_rule=profile,
+                                 bounds=bounds)
+    rho_h, sigma_true = xp.asarray(ns.rho, dtype), xp.asarray(ns.sigma, dtype)
     out = ns.intervals[-1]
-    u_bar = jnp.maximum(jnp.abs(out.lower), jnp.abs(out.upper)).astype(dtype)
-    concrete = is_concrete(sigma_true) and is_concrete(u_bar)
+    u_bar = xp.asarray(xp.maximum(xp.abs(out.lower), xp.abs(out.upper)), dtype)
+    concrete = xp is np
     reasons: list[str] = []
     info: dict[str, Any] = {
-        "sigma_true_max": float(jnp.max(sigma_true)) if concrete else None,
-        "rho_min": float(jnp.min(rho_h)) if concrete else None, "output_bound": _facts(u_bar)}
-    weights = tuple(jnp.asarray(w).astype(dtype) for w in net.weights)
+        "sigma_true_max": float(np.max(sigma_true)) if concrete else None,
+        "rho_min": float(np.min(rho_h)) if concrete else None, "output_bound": _facts(u_bar)}
+    weights = tuple(xp.asarray(w, dtype) for w in net.weights)
     if profile == "sound":
         if delta_sigma is not None and concrete and np.any(delta_sigma < np.asarray(sigma_true)):
             raise UnsoundSettingError(
@@ -254,24 +295,24 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
                 f"{info['sigma_true_max']:g} on the region (DESIGN.md item 1); expected "
                 f"delta_sigma >= {info['sigma_true_max']:g}, or leave delta_sigma unset, or use "
                 f"profile='paper'")
-        sigma_h = sigma_true if delta_sigma is None else jnp.full_like(sigma_true, delta_sigma)
+        sigma_h = sigma_true if delta_sigma is None else xp.full_like(sigma_true, delta_sigma)
         rho, sigma = rho_h, sigma_h
         if net.u_max is None:
             mode = "none"
         elif saturation in ("model", "generalized"):
             mode = "modelled"
-            weights = weights + (jnp.eye(net.m, dtype=dtype),)
+            weights = weights + (xp.eye(net.m, dtype=dtype),)
             # generalized: sat's global sector [0, 1]; (gs1) adds the rest
-            out_rho = ns.output_rho if saturation == "model" else jnp.zeros(net.m)
-            rho = jnp.concatenate([rho, out_rho.astype(dtype)])
-            sigma = jnp.concatenate([sigma, ns.output_sigma.astype(dtype)])
+            out_rho = ns.output_rho if saturation == "model" else xp.zeros(net.m)
+            rho = xp.concatenate([rho, xp.asarray(out_rho, dtype)])
+            sigma = xp.concatenate([sigma, xp.asarray(ns.output_sigma, dtype)])
         else:
             mode = "ignored"
             reasons.append(f"input saturation u_max={net.u_max:g} not modelled: the LMIs assume "
                            f"u = W_(l+1) m_l (saturation='ignore', DESIGN item 5)")
     else:
         ds = 1.0 if delta_sigma is None else delta_sigma
-        sigma_h = jnp.full_like(sigma_true, ds)
+        sigma_h = xp.full_like(sigma_true, ds)
         note = (f", below the activation's bound {info['sigma_true_max']:g}"
                 if concrete and np.any(ds < np.asarray(sigma_true)) else "")
         reasons.append(f"paper profile: sigma = delta_sigma = {ds:g} for every neuron, not "
@@ -282,19 +323,19 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
         if np.any(swapped):
             reasons.append(f"paper profile: rho > sigma at {int(swapped.sum())} neurons; the "
                            f"paper's (dnnqc) then encodes the sector [sigma, rho]")
-        rho, sigma = jnp.minimum(rho_h, sigma_h), jnp.maximum(rho_h, sigma_h)  # same M_DNN
+        rho, sigma = xp.minimum(rho_h, sigma_h), xp.maximum(rho_h, sigma_h)  # same M_DNN
         mode = "none" if net.u_max is None else "ignored"
         if net.u_max is not None:
             reasons.append(f"paper profile: input saturation u_max={net.u_max:g} not modelled "
                            f"(DESIGN item 5)")
     if sectors is not None:
-        rho_o, sigma_o = (jnp.broadcast_to(jnp.asarray(s, dtype), rho.shape) for s in sectors)
+        rho_o, sigma_o = (xp.broadcast_to(xp.asarray(s, dtype), rho.shape) for s in sectors)
         if not (is_concrete(rho) and np.all(np.asarray(rho_o) <= np.asarray(rho))
                 and np.all(np.asarray(sigma_o) >= np.asarray(sigma))):
             reasons.append("caller-supplied sectors do not contain the computed local sectors")
         rho, sigma = rho_o, sigma_o
         info["sectors"] = "caller"
-    u_bound = u_bar if net.u_max is None else jnp.minimum(u_bar, net.u_max)
+    u_bound = u_bar if net.u_max is None else xp.minimum(u_bar, net.u_max)
     info.update(saturation=mode, u_bound=_facts(u_bound), a=int(rho.size), bounds=bounds,
                 preactivation_intervals=[[_facts(box.lower), _facts(box.upper)]
                                          for box in ns.intervals],
@@ -335,9 +376,9 @@ def setup(loop: Any, net: Any, structure: type[LoopStructure], *, delta_rho: flo
     model = network_model(net, delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
                           saturation=saturation, sectors=sectors, bounds=bounds)
     iqc_info, iqc_reasons = iqc_check(loop)
-    return Setup(model, structure.from_loop(loop, model.weights),
-                 tuple(jnp.asarray(w) for w in model.weights), jnp.asarray(model.rho),
-                 jnp.asarray(model.sigma), iqc_info, model.reasons + iqc_reasons)
+    weights = tuple(as_array(w) for w in model.weights)
+    return Setup(model, structure.from_loop(loop, weights), weights, as_array(model.rho),
+                 as_array(model.sigma), iqc_info, model.reasons + iqc_reasons)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

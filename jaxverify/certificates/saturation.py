@@ -57,6 +57,7 @@ from jaxverify.bounds import output_linear_bounds_jit
 from jaxverify.certificates.structure import sym
 from jaxverify.errors import SettingError
 from jaxverify.sdp.compile import LMI
+from jaxverify.sdp.exported import stored_call
 
 B0_START = 0.1
 """``b0`` of a problem built without one (in the units of ``tau u_max``)."""
@@ -126,8 +127,13 @@ def generalized_sector_lmis(struct: Any, net: Any, model: Any, b0: Any) -> tuple
     for ``settings``). jnp in the
     weights and the radii: certified training differentiates through the lines."""
     b0 = check_b0(b0, struct.m)
-    lines = output_linear_bounds_jit(net, jnp.asarray(model.p_bar, jnp.float64))
-    a_lo, b_lo, a_hi, b_hi = (jnp.asarray(t, jnp.float64) for t in lines)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((net, model.p_bar))):
+        lines = output_linear_bounds_jit(net, jnp.asarray(model.p_bar, jnp.float64))
+        a_lo, b_lo, a_hi, b_hi = (jnp.asarray(t, jnp.float64) for t in lines)
+    else:  # a stored export where the CLI keeps them (sdp.exported), then NumPy
+        lines = stored_call(output_linear_bounds_jit, (net, np.asarray(model.p_bar, np.float64)),
+                            "jaxverify.bounds.output_linear_bounds")
+        a_lo, b_lo, a_hi, b_hi = (np.asarray(t, np.float64) for t in lines)
     lmis, u_max = [], float(net.u_max)
     for c in range(struct.m):
         tag = "" if struct.m == 1 else f"[{c}]"

@@ -57,11 +57,12 @@ def intersample_bounds(plant: Any, steps: int, u_bound: Any,
 
     Returns:
         ``rows`` of shape ``(steps, v, n)`` (NumPy: plant constants) and ``bounds`` of shape
-        ``(steps, v)`` (jnp: differentiable in ``u_bound``).
+        ``(steps, v)`` (NumPy, or jnp while ``u_bound`` is traced: differentiable in it).
     """
     A, B, F, C, D = (np.asarray(getattr(plant, k), np.float64)
                      for k in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma"))
-    u_b = jnp.broadcast_to(jnp.asarray(u_bound, jnp.float64), (B.shape[1],))
+    xp = jnp if isinstance(u_bound, jax.core.Tracer) else np
+    u_b = xp.broadcast_to(xp.asarray(u_bound, np.float64), (B.shape[1],))
     w_b = np.full(F.shape[1], float(w_bound))
     powers = [np.eye(A.shape[0])]
     for _ in range(1, steps):
@@ -74,7 +75,7 @@ def intersample_bounds(plant: Any, steps: int, u_bound: Any,
             r = r + np.abs(CA @ B) @ u_b + np.abs(CA @ F) @ w_b
         rows.append(C @ powers[i])
         bounds.append(float(plant.nu_bound) - r)
-    return np.asarray(rows), jnp.stack(bounds)
+    return np.asarray(rows), xp.stack(bounds)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,7 +147,8 @@ def validity_lmis(struct: Any, loop: Any, model: Any, *,
     Returns:
         The LMIs, the reasons (the intersample gap when it cannot be closed), and info.
     """
-    W1 = jnp.asarray(model.W1, jnp.float64)
+    W1 = (np.asarray(model.W1, np.float64) if is_concrete(model.W1)
+          else jnp.asarray(model.W1, jnp.float64))
     if is_concrete(model.p_bar):
         p_bar = np.broadcast_to(np.asarray(model.p_bar, np.float64), (W1.shape[0],))
         if W1.shape != (struct.widths[0], struct.n) or not np.all(p_bar > 0):

@@ -93,8 +93,8 @@ SETTINGS = (
                                       "module:function (README, 'Your own system')"),
     ("expert", str, "mpc", None, "expert: mpc (cvxpy, parametrised) or lqr (saturated LQR)"),
     ("samples", int, 2000, 300, "expert: states sampled uniformly in the box"),
-    ("box", _floats, (0.73, 6.0), None, "expert: half-widths of the state box, one per state "
-                                        "(the pendulum's X1,X2)"),
+    ("box", _floats, None, None, "expert: half-widths of the state box, one per state (the "
+                                  "pendulum's X1,X2; default: phi,6)"),
     ("horizon", int, 10, 10, "expert: MPC horizon N (Q = 2I, R = 1)"),
     ("seed", int, 0, None, "seed of every random choice (same config: same weights)"),
     ("widths", _ints, (32, 32), (8, 8), "imitation: hidden widths, e.g. 32,32"),
@@ -107,6 +107,8 @@ SETTINGS = (
                                              "W1 keeps the certified region large)"),
     ("init_weights", str, None, None, "imitation: start from these weights (a W1.csv.. "
                                       "directory or .npz, e.g. the paper's)"),
+    ("phi", float, None, None, "the pendulum's IQC range |x1| <= phi (expert, certificate; "
+                               "default 0.73; a system file gives its own nu_range)"),
     ("umax", float, 0.7, None, "input saturation |u| <= umax (expert, network, certificate)"),
     ("steps", int, 40, 6, "certified: outer steps (one SDP solve each)"),
     ("lam", float, 0.05, 0.05, "certified: weight of log det P1 (or trace P1) in the loss"),
@@ -166,14 +168,13 @@ def _text(value) -> str:
 
 def _expected(parse, default) -> str:
     """What a setting's flag takes, for the error of a value that does not parse."""
-    example = _text(default)
-    return {int: f"an integer like {example}", float: f"a number like {example}",
-            _flag: "true or false", _ratio: f"a number or none, like {example}",
-            _ints: f"comma-separated integers like {example}",
-            _floats: f"comma-separated numbers like {example}",
-            _ratios: f"comma-separated numbers or none, like {example}",
-            str: "a string" if default is None else f"a string like {example}"}.get(
-        parse, f"a value like {example}")
+    like = "" if default is None else f" like {_text(default)}"
+    return {int: f"an integer{like}", float: f"a number{like}",
+            _flag: "true or false", _ratio: f"a number or none,{like}",
+            _ints: f"comma-separated integers{like}",
+            _floats: f"comma-separated numbers{like}",
+            _ratios: f"comma-separated numbers or none,{like}",
+            str: f"a string{like}"}.get(parse, f"a value{like}")
 
 
 def _from_toml(parse, value) -> str:
@@ -268,6 +269,8 @@ def resolve(args) -> dict:
         except (TypeError, ValueError, OverflowError):
             raise CLIError(source, f"expected {_expected(parse, default)}, got {shown}"
                            ) from None
+    if out["box"] is None:
+        out["box"] = (0.73 if out["phi"] is None else out["phi"], 6.0)
     try:
         _check(out)
     except CLIError as exc:  # a value out of range from the TOML file: named as in the file
@@ -318,6 +321,11 @@ def _check(cfg: dict) -> None:
     if cfg["xi_ratio"] is not None:
         check_number("--xi-ratio", cfg["xi_ratio"], lo=0, lo_open=True,
                      note=" (Xi1 >= xi_ratio Xi2; none: free)")
+    if cfg["phi"] is not None:
+        check_number("--phi", cfg["phi"], lo=0, lo_open=True, note=" (|x1| <= phi, in rad)")
+        if cfg["system"] != "pendulum":
+            raise CLIError("--phi", f"expected --system pendulum with --phi (a system file gives "
+                                    f"its own [region] nu_range), got --system {cfg['system']}")
     n = _loop(cfg).n
     if len(cfg["box"]) != n or not all(math.isfinite(b) and b > 0 for b in cfg["box"]):
         raise CLIError("--box", f"expected {n} finite half-widths > 0 (one per state of "
@@ -343,7 +351,8 @@ def _cert_settings(cfg: dict):
                                vartheta_max=cfg["vartheta_max"], eps1=cfg["eps1"],
                                eps2=cfg["eps2"], mu=cfg["mu"], g=cfg["g"],
                                xi_ratio=cfg["xi_ratio"], bounds=cfg["bounds"],
-                               system=cfg["system"], saturation=cfg["saturation"])
+                               system=cfg["system"], saturation=cfg["saturation"],
+                               **({} if cfg["phi"] is None else {"phi": cfg["phi"]}))
 
 
 def _loop(cfg: dict, x64: bool = True):

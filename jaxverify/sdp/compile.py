@@ -251,8 +251,11 @@ class TraceObjective:
     weight: Any | None = None
 
     def __call__(self, v: Vars) -> jax.Array:
-        return jnp.trace(v[self.name] if self.weight is None
-                         else jnp.asarray(self.weight) @ v[self.name])
+        x, w = v[self.name], self.weight
+        if not any(isinstance(t, jax.core.Tracer) for t in (x, w)):  # NumPy: no XLA program
+            x = np.asarray(x)
+            return np.trace(x if w is None else np.asarray(w, x.dtype) @ x)
+        return jnp.trace(x if w is None else jnp.asarray(w) @ x)
 
     def as_lmi(self, spec: VariableSpec) -> LMI:
         """The objective as a 1 x 1 :class:`LMI` with ``args`` (the weight)."""

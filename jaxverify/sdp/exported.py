@@ -13,9 +13,15 @@ behaviour that key covers are stored: objects defined in jaxverify whose repr ho
 address and no numpy elision; anything else is simply jitted. A file that cannot be read is
 traced again and replaced; one that cannot be written leaves the call jitted.
 
-Soundness does not rest on this cache: the float64 check of a returned point
-(:func:`~jaxverify.sdp.solve.check_point`) calls the LMI functions themselves, so a stale entry
-could cost a certificate, never make a false one verified.
+What is stored: the LMIs' linearisations, and the network's bounds that give the LMIs their
+constants (the pre-activation intervals and sectors of
+:func:`~jaxverify.certificates.problem.network_model`, the generalized saturation's output
+lines). No entry is stale: the key covers jaxverify's source and JAX's versions. A wrong
+linearisation could only cost a certificate, since the float64 check of a returned point
+(:func:`~jaxverify.sdp.solve.check_point`) calls the LMI functions themselves. The bounds are
+trusted as JAX's persistent cache is, which holds their compiled code beside them: only a file
+altered by hand could change them, and ``JAXVERIFY_CACHE_DIR=off`` runs without either cache
+(e.g. ``JAXVERIFY_CACHE_DIR=off jaxverify check CERT.json`` for a check that reads no cache).
 """
 
 from __future__ import annotations

@@ -329,9 +329,8 @@ def solve(spec: VariableSpec, lmis: Sequence[LMI],
     x = np.asarray(point, dtype=np.float64)
     check = check_point(spec, lmis, x, options)
     with jax.enable_x64(True):
-        values = _unpacked(spec, x)
-        obj = None if objective is None else float(objective(values))
-    variables = {k: np.asarray(v, dtype=np.float64) for k, v in values.items()}
+        variables = {k: np.asarray(v, dtype=np.float64) for k, v in _unpacked(spec, x).items()}
+        obj = None if objective is None else float(objective(variables))
     timings["check_s"] = time.perf_counter() - t2
     status, message, hint = Status.VERIFIED, "", ""
     if not check.ok:

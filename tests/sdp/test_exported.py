@@ -2,6 +2,8 @@
 that a stored export is used without tracing the function again and gives the same affine maps,
 and that unreadable, unwritable and unkeyable cases fall back to plain jit."""
 
+from unittest import mock
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,8 +34,11 @@ def store(tmp_path, monkeypatch):
 
 
 def _problem():
+    """The problem, built without the store: the network's bounds are stored exports too, and
+    the files these tests count are the LMIs' only."""
     net = network_from_weights([np.asarray(w) for w in lqr_weights()], u_max=0.7)
-    return build_event_triggered(pendulum(with_sector=True), net, **ETC)
+    with mock.patch.object(exported, "store", lambda: None):
+        return build_event_triggered(pendulum(with_sector=True), net, **ETC)
 
 
 def _boom(*args):
@@ -115,3 +120,34 @@ def test_an_unwritable_store_leaves_the_call_jitted(tmp_path, monkeypatch):
     jitted = jax.jit(lambda x: x - 1.0)
     np.testing.assert_allclose(exported.stored_call(jitted, (np.ones(2),), _problem().lmis[0].fn), 0.0)
     assert blocker.read_text().startswith("a file")
+
+
+def test_the_networks_bounds_are_the_same_through_the_store(store, monkeypatch):
+    """The pre-activation bounds, sectors and (generalized saturation) output lines behind the
+    LMIs are stored exports too; read back without tracing, they give the same settings."""
+    import jaxverify.certificates.problem as problem_module
+    import jaxverify.certificates.saturation as saturation_module
+
+    net = network_from_weights([np.asarray(w) for w in lqr_weights()], u_max=0.7)
+    facts = ("rho", "sigma", "u_bound", "output_bound", "preactivation_intervals", "output_lines")
+
+    def settings():
+        built = build_event_triggered(pendulum(with_sector=True), net, saturation="generalized",
+                                      **ETC)
+        return {k: built.settings[k] for k in facts}
+
+    with mock.patch.object(exported, "store", lambda: None):
+        plain = settings()
+    assert not store.exists()
+    first = settings()
+    assert len(sorted(store.glob("*.bin"))) == 2  # the sectors and the output lines
+    exported._read.cache_clear()
+    problem_module._jitted.cache_clear()
+    monkeypatch.setattr(problem_module, "network_sectors", _boom)
+    monkeypatch.setattr(saturation_module, "output_linear_bounds_jit", _boom)
+    second = settings()
+    expected = jax.tree.leaves(plain)
+    assert len(expected) > 40  # every number of every layer
+    for got in (first, second):
+        assert jax.tree.structure(got) == jax.tree.structure(plain)
+        np.testing.assert_allclose(jax.tree.leaves(got), expected, rtol=1e-14, atol=0)

@@ -8,6 +8,7 @@ import shutil
 
 import pytest
 
+import jaxverify.cli.train as train_cli
 import jaxverify.training.certified as certified_module
 from tests.helpers import run_cli
 
@@ -148,6 +149,9 @@ def test_ctrl_c_in_the_trigger_sweep_keeps_the_finished_points(quick_run, tmp_pa
     (["--settings-learning-rate", "-1"], None, "--settings-learning-rate"),
     (["--activation", "foo"], None, "--activation"),
     (["--box", "inf,1"], None, "--box"),
+    (["--phi", "0"], None, "--phi"),
+    (["--phi", "one"], None, "--phi"),
+    (["--phi", "1", "--system", "{tmp}/text.txt"], None, "--phi"),
     (["--pareto-eps-scales", "0"], None, "--pareto-eps-scales"),
     (["--pareto-xi-ratios", "-1"], None, "--pareto-xi-ratios"),
     (["--init-weights", "{tmp}/missing"], None, "--init-weights"),
@@ -184,6 +188,29 @@ def test_bad_input_is_one_line_naming_the_flag(tmp_path, capsys, argv, config, f
     lines = err.strip().splitlines()
     assert len(lines) == 1 and flag in lines[0], err
     assert not (tmp_path / "out").exists()  # refused before any work: nothing made
+
+
+def test_phi_sets_the_pendulums_iqc_range_and_the_experts_box():
+    import argparse
+
+    from jaxverify.cli.train import _cert_settings, _loop, resolve
+
+    def cfg(*argv):
+        parser = argparse.ArgumentParser()
+        sub = parser.add_subparsers()
+        train_cli.add_parser(sub)
+        return resolve(parser.parse_args(["train", "--out", "x", *argv]))
+
+    default, wide = cfg(), cfg("--phi", "1.1")
+    assert default["box"] == (0.73, 6.0) and _loop(default).plant.nu_bound == 0.73
+    assert wide["box"] == (1.1, 6.0) and _loop(wide).plant.nu_bound == 1.1
+    assert _cert_settings(wide).phi == 1.1
+    assert cfg("--phi", "1.1", "--box", "0.5,3")["box"] == (0.5, 3.0)  # an explicit box stays
+    # the wider range's IQC is another one (the slope of x - sin x on |x1| <= phi), not a label
+    import numpy as np
+
+    assert not np.allclose(np.asarray(_loop(wide).C), np.asarray(_loop(default).C))
+    assert dict(_loop(wide).system.kwargs)["phi"] == 1.1  # recorded: a check rebuilds it
 
 
 def test_init_weights_of_other_widths_are_refused(quick_run, tmp_path, capsys):
