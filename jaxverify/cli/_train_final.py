@@ -239,6 +239,6 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
                            "delta_rho": trained.delta_rho}, "settings": cfg}
     write_json_atomic(out / "summary.json", summary, indent=2)
     for row in rows:
-        print("  " + ", ".join(f"{k} {v if not isinstance(v, float) else round(v, 5)}"
-                               for k, v in row.items()))
+        print("  " + ", ".join(f"{k} {f'{v:.6g}' if isinstance(v, float) else v}"
+                               for k, v in row.items()))  # 6 digits: an MSE of 2e-7 is not 0
     return bool(cert.verified and report is not None and report.survived)

@@ -10,12 +10,15 @@ import pytest
 
 from jaxverify import network_from_weights, pendulum
 from jaxverify.certificates import build_event_triggered
+from jaxverify.sdp import exported
 
 ETC = dict(delta_rho=0.3, vartheta_min=1, vartheta_max=3, eps1=0.003, eps2=0.002)
 
 
 @pytest.mark.parametrize("saturation, programs", [("model", 1), ("generalized", 2)])
-def test_a_new_networks_problem_compiles_only_its_bound_programs(caplog, saturation, programs):
+def test_a_new_networks_problem_compiles_only_its_bound_programs(caplog, monkeypatch,
+                                                                saturation, programs):
+    monkeypatch.setattr(exported, "store", lambda: None)  # as the library runs (no CLI cache)
     rng = np.random.default_rng(11)
     widths = (7, 5) if saturation == "model" else (6, 9)  # shapes no other test compiles
     shapes = [(widths[0], 2), (widths[1], widths[0]), (1, widths[1])]
