@@ -322,7 +322,8 @@ def _check(cfg: dict) -> None:
         check_number("--xi-ratio", cfg["xi_ratio"], lo=0, lo_open=True,
                      note=" (Xi1 >= xi_ratio Xi2; none: free)")
     if cfg["phi"] is not None:
-        check_number("--phi", cfg["phi"], lo=0, lo_open=True, note=" (|x1| <= phi, in rad)")
+        check_number("--phi", cfg["phi"], lo=0, lo_open=True, hi=math.pi,
+                     note=" (|x1| <= phi, in rad: the range where x1 - sin x1's sector is known)")
         if cfg["system"] != "pendulum":
             raise CLIError("--phi", f"expected --system pendulum with --phi (a system file gives "
                                     f"its own [region] nu_range), got --system {cfg['system']}")

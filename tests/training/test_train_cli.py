@@ -151,6 +151,7 @@ def test_ctrl_c_in_the_trigger_sweep_keeps_the_finished_points(quick_run, tmp_pa
     (["--box", "inf,1"], None, "--box"),
     (["--phi", "0"], None, "--phi"),
     (["--phi", "one"], None, "--phi"),
+    (["--phi", "4"], None, "--phi"),
     (["--phi", "1", "--system", "{tmp}/text.txt"], None, "--phi"),
     (["--pareto-eps-scales", "0"], None, "--pareto-eps-scales"),
     (["--pareto-xi-ratios", "-1"], None, "--pareto-xi-ratios"),
