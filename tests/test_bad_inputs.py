@@ -46,6 +46,12 @@ CASES = [
      EXIT_USAGE, "--radii-rounds: expected an integer in [1, 10], got 0"),
     ("cert-per-neuron-grid", [*CERT, "--region-radii", "per-neuron", "--grid", "eps1=0.1,0.2"],
      EXIT_USAGE, "--region-radii: per-neuron radii refine one point"),
+    # the pendulum's IQC range: (0, pi], for the pendulum only
+    ("cert-phi-0", [*CERT, "--phi", "0"], EXIT_USAGE, "--phi: expected a finite number in (0"),
+    ("cert-phi-above-pi", [*CERT, "--phi", "3.2"], EXIT_USAGE,
+     "--phi: expected a finite number in (0, 3.14159], got 3.2"),
+    ("cert-phi-system-file", [*CERT, "--phi", "1", "--system", "{tmp}/absent.toml"], EXIT_USAGE,
+     "--phi: expected --system pendulum with --phi"),
     # 3. --converge-tol: finite > 0
     ("sim-converge-tol-negative", [*SIM, "--converge-tol", "-1"], EXIT_USAGE,
      "--converge-tol: expected a finite number > 0, got -1"),

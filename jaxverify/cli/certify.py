@@ -13,6 +13,7 @@ final ``{"kind": "search", ...}`` line.
 from __future__ import annotations
 
 import contextlib
+import math
 
 import numpy as np
 
@@ -96,6 +97,10 @@ def add_parser(sub) -> None:
                    help="stack the pointwise sector IQC on the system's IQCs (the pendulum's: "
                         "off-by-one)")
     p.add_argument("--system", default="pendulum", help=SYSTEM_HELP + " (default: pendulum)")
+    p.add_argument("--phi", type=float, default=None,
+                   help="the pendulum's IQC range |x1| <= phi in rad, in (0, pi] (default 0.73, "
+                        "its system file's; with --system pendulum only: a file gives its own "
+                        "nu_range)")
     p.add_argument("--weights", default=None,
                    help=WEIGHTS_HELP)
     p.add_argument("--umax", type=float, default=0.7, help=UMAX_HELP)
@@ -180,6 +185,11 @@ def _check_settings(args) -> None:
     check_number("--vartheta-min", args.vartheta_min, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--vartheta-max", args.vartheta_max, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--delta-rho", args.delta_rho, lo=0, lo_open=True)
+    if args.phi is not None:
+        check_number("--phi", args.phi, lo=0, lo_open=True, hi=math.pi)
+        if args.system != "pendulum":
+            raise CLIError("--phi", f"expected --system pendulum with --phi (a system file gives "
+                                    f"its own [region] nu_range), got --system {args.system}")
     check_number("--radii-rounds", args.radii_rounds, lo=1, hi=MAX_RADII_ROUNDS, integer=True)
     check_number("--saturation-rounds", args.saturation_rounds, lo=1, hi=SAT_MAX_ROUNDS,
                  integer=True)
@@ -351,6 +361,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     from jaxverify.certificates.schemes import DEFAULT_EPS
     from jaxverify.sdp import SolverOptions
     from jaxverify.sdp.solve import CLARABEL_TOLERANCES
+    from jaxverify.systems import pendulum
     _check_settings(args)
     grid = _parse_grid(args.grid)
     search = parse_floats(args.search_delta_rho, "--search-delta-rho") \
@@ -409,7 +420,9 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     with jax.enable_x64(True):
         net, weights_path = load_network(args.weights, u_max)
         try:
-            loop = load_system_arg(args.system).loop(args.profile, args.with_sector)
+            loop = (load_system_arg(args.system).loop(args.profile, args.with_sector)
+                    if args.phi is None else
+                    pendulum(phi=args.phi, profile=args.profile, with_sector=args.with_sector))
         except JaxVerifyError as exc:
             raise CLIError("--system", str(exc)) from None
         check_network(net, loop, certificate=True)

@@ -200,3 +200,27 @@ def test_python_m_jaxverify_is_the_command():
                           text=True, timeout=120, cwd=Path(__file__).resolve().parents[2])
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == f"jaxverify {version('jaxverify')}"
+
+
+def test_certify_phi_is_the_pendulums_iqc_range_and_the_certificate_keeps_it(tmp_path, capsys):
+    """``--phi 1`` certifies the pendulum with the IQC on |x1| <= 1 (its wider slope bound
+    1 - cos 1), records it, and ``check`` rebuilds that loop: the certificate re-checks."""
+    import jax
+
+    from jaxverify.network import network_from_weights, save_weights
+    from tests.helpers import lqr_weights
+
+    with jax.enable_x64(True):
+        save_weights(network_from_weights(lqr_weights()), tmp_path / "net")
+    certs = {}
+    for phi in ("0.73", "1.0"):
+        out = tmp_path / f"phi{phi}.json"
+        code, text, _ = run_cli(capsys, "certify", "--weights", str(tmp_path / "net"), "--phi",
+                                phi, "--with-sector", "--delta-rho", "0.3", "--json", str(out))
+        assert code == 0, text
+        certs[phi] = json.loads(out.read_text())
+        assert certs[phi]["status"] == "verified" and certs[phi]["settings"]["phi"] == float(phi)
+        code, text, _ = run_cli(capsys, "check", str(out))
+        assert code == 0, text
+    iqc = [c["settings"]["iqc"] for c in certs.values()]
+    assert iqc[0] != iqc[1]  # another slope bound in the off-by-one IQC, not only a label
