@@ -34,6 +34,14 @@ def is_concrete(value) -> bool:
     return has_shape(value) and not isinstance(value, jax.core.Tracer)
 
 
+def array_module(*trees):
+    """``jax.numpy`` if a leaf of ``trees`` is a tracer (a gradient or a jit reaches it), else
+    ``numpy``: concrete data is then computed without an XLA program, where each eager jnp
+    operation compiles one in a new process (10-15 ms each)."""
+    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(trees))
+    return jnp if traced else np
+
+
 def as_array(x, dtype=None):
     """``jnp.asarray(x, dtype)``, except that concrete data (NumPy arrays, numbers, nested
     lists of them) goes to the device by ``jax.device_put``: in a new process ``jnp.asarray``

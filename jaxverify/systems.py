@@ -11,11 +11,17 @@ import dataclasses
 import hashlib
 from typing import Any, Callable
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import as_array, has_shape, is_concrete, pytree_dataclass, static_field
+from jaxverify._pytree import (
+    array_module,
+    as_array,
+    has_shape,
+    is_concrete,
+    pytree_dataclass,
+    static_field,
+)
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.nonlinearities import X_MINUS_SIN_X, nonlinearity_facts
 
@@ -280,8 +286,7 @@ def augment(plant: Plant, iqc: IQCFilter, system: SystemRecord | None = None) ->
             f"expected an IQC filter for nu in R^{plant.v}, omega in R^{plant.w}; got B_Phi "
             f"{tuple(iqc.B_Phi.shape)}, F_Phi {tuple(iqc.F_Phi.shape)}"
         )
-    traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((plant, iqc)))
-    A, B, C, D = (as_array(m) for m in _augmented(jnp if traced else np, plant, iqc))
+    A, B, C, D = (as_array(m) for m in _augmented(array_module(plant, iqc), plant, iqc))
     return Loop(A=A, B=B, C=C, D=D, plant=plant, iqc=iqc, system=system)
 
 

@@ -19,10 +19,9 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import as_array, is_concrete
+from jaxverify._pytree import array_module, as_array, is_concrete
 from jaxverify.bounds import (
     BOUNDS_METHODS,
     Interval,
@@ -267,8 +266,7 @@ def network_model(net: Any, *, delta_rho: float, delta_sigma: float | None, prof
     if np.ndim(delta_rho) == 1 and np.shape(delta_rho) != (a1,):
         raise ShapeError(f"expected delta_rho a number or {a1} radii (one per first-layer "
                          f"neuron), got {np.shape(delta_rho)[0]}")
-    xp = jnp if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((net, delta_rho))) \
-        else np
+    xp = array_module(net, delta_rho)
     radii = xp.broadcast_to(xp.asarray(delta_rho, dtype), (a1,))
     box = Interval(-radii, radii)
     if xp is np:  # a stored export where the CLI keeps them (sdp.exported): no trace anew

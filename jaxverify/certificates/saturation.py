@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import is_concrete
+from jaxverify._pytree import array_module, is_concrete
 from jaxverify.bounds import output_linear_bounds_jit
 from jaxverify.certificates.structure import sym
 from jaxverify.errors import SettingError
@@ -127,7 +127,7 @@ def generalized_sector_lmis(struct: Any, net: Any, model: Any, b0: Any) -> tuple
     for ``settings``). jnp in the
     weights and the radii: certified training differentiates through the lines."""
     b0 = check_b0(b0, struct.m)
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((net, model.p_bar))):
+    if array_module(net, model.p_bar) is jnp:
         lines = output_linear_bounds_jit(net, jnp.asarray(model.p_bar, jnp.float64))
         a_lo, b_lo, a_hi, b_hi = (jnp.asarray(t, jnp.float64) for t in lines)
     else:  # a stored export where the CLI keeps them (sdp.exported), then NumPy

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxverify._pytree import is_concrete
+from jaxverify._pytree import array_module, is_concrete
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.sdp.compile import LMI
 from jaxverify.sdp.variables import take
@@ -61,7 +61,7 @@ def intersample_bounds(plant: Any, steps: int, u_bound: Any,
     """
     A, B, F, C, D = (np.asarray(getattr(plant, k), np.float64)
                      for k in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma"))
-    xp = jnp if isinstance(u_bound, jax.core.Tracer) else np
+    xp = array_module(u_bound)
     u_b = xp.broadcast_to(xp.asarray(u_bound, np.float64), (B.shape[1],))
     w_b = np.full(F.shape[1], float(w_bound))
     powers = [np.eye(A.shape[0])]
@@ -147,8 +147,7 @@ def validity_lmis(struct: Any, loop: Any, model: Any, *,
     Returns:
         The LMIs, the reasons (the intersample gap when it cannot be closed), and info.
     """
-    W1 = (np.asarray(model.W1, np.float64) if is_concrete(model.W1)
-          else jnp.asarray(model.W1, jnp.float64))
+    W1 = array_module(model.W1).asarray(model.W1, np.float64)
     if is_concrete(model.p_bar):
         p_bar = np.broadcast_to(np.asarray(model.p_bar, np.float64), (W1.shape[0],))
         if W1.shape != (struct.widths[0], struct.n) or not np.all(p_bar > 0):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -64,6 +65,17 @@ def _num(x) -> str:
     """``1000`` for integral values (not ``1e+03``), else ``%g``."""
     x = float(x)
     return str(int(x)) if np.isfinite(x) and x.is_integer() and abs(x) < 1e16 else f"{x:g}"
+
+
+def check_phi(phi: float | None, system: str) -> None:
+    """``--phi``, the pendulum's IQC range: None, or in ``(0, pi]`` (where the facts of
+    ``x1 - sin x1`` are derived) with ``--system pendulum``; else :class:`CLIError`."""
+    if phi is None:
+        return
+    check_number("--phi", phi, lo=0, lo_open=True, hi=math.pi)
+    if system != "pendulum":
+        raise CLIError("--phi", f"expected --system pendulum with --phi (a system file gives its "
+                                f"own [region] nu_range), got --system {system}")
 
 
 def check_number(flag: str, value, *, lo: float | None = None, hi: float | None = None,

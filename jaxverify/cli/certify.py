@@ -13,7 +13,6 @@ final ``{"kind": "search", ...}`` line.
 from __future__ import annotations
 
 import contextlib
-import math
 
 import numpy as np
 
@@ -29,6 +28,7 @@ from jaxverify.cli._common import (
     check_g,
     check_network,
     check_number,
+    check_phi,
     check_trigger_flags,
     exit_codes_epilog,
     load_network,
@@ -185,11 +185,7 @@ def _check_settings(args) -> None:
     check_number("--vartheta-min", args.vartheta_min, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--vartheta-max", args.vartheta_max, lo=1, hi=MAX_INTERVAL, integer=True)
     check_number("--delta-rho", args.delta_rho, lo=0, lo_open=True)
-    if args.phi is not None:
-        check_number("--phi", args.phi, lo=0, lo_open=True, hi=math.pi)
-        if args.system != "pendulum":
-            raise CLIError("--phi", f"expected --system pendulum with --phi (a system file gives "
-                                    f"its own [region] nu_range), got --system {args.system}")
+    check_phi(args.phi, args.system)
     check_number("--radii-rounds", args.radii_rounds, lo=1, hi=MAX_RADII_ROUNDS, integer=True)
     check_number("--saturation-rounds", args.saturation_rounds, lo=1, hi=SAT_MAX_ROUNDS,
                  integer=True)

@@ -40,6 +40,7 @@ from jaxverify.cli._common import (
     CLIError,
     check_g,
     check_number,
+    check_phi,
     exit_codes_epilog,
     read_config,
 )
@@ -321,12 +322,7 @@ def _check(cfg: dict) -> None:
     if cfg["xi_ratio"] is not None:
         check_number("--xi-ratio", cfg["xi_ratio"], lo=0, lo_open=True,
                      note=" (Xi1 >= xi_ratio Xi2; none: free)")
-    if cfg["phi"] is not None:
-        check_number("--phi", cfg["phi"], lo=0, lo_open=True, hi=math.pi,
-                     note=" (|x1| <= phi, in rad: the range where x1 - sin x1's sector is known)")
-        if cfg["system"] != "pendulum":
-            raise CLIError("--phi", f"expected --system pendulum with --phi (a system file gives "
-                                    f"its own [region] nu_range), got --system {cfg['system']}")
+    check_phi(cfg["phi"], cfg["system"])
     n = _loop(cfg).n
     if len(cfg["box"]) != n or not all(math.isfinite(b) and b > 0 for b in cfg["box"]):
         raise CLIError("--box", f"expected {n} finite half-widths > 0 (one per state of "

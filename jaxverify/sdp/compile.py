@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from jaxverify._pytree import array_module
 from jaxverify.sdp.exported import stored_call
 from jaxverify.sdp.variables import Vars, VariableSpec
 from jaxverify.errors import SettingError, ShapeError
@@ -251,11 +252,9 @@ class TraceObjective:
     weight: Any | None = None
 
     def __call__(self, v: Vars) -> jax.Array:
-        x, w = v[self.name], self.weight
-        if not any(isinstance(t, jax.core.Tracer) for t in (x, w)):  # NumPy: no XLA program
-            x = np.asarray(x)
-            return np.trace(x if w is None else np.asarray(w, x.dtype) @ x)
-        return jnp.trace(x if w is None else jnp.asarray(w) @ x)
+        xp = array_module(v[self.name], self.weight)
+        x = xp.asarray(v[self.name])
+        return xp.trace(x if self.weight is None else xp.asarray(self.weight, x.dtype) @ x)
 
     def as_lmi(self, spec: VariableSpec) -> LMI:
         """The objective as a 1 x 1 :class:`LMI` with ``args`` (the weight)."""
