@@ -115,32 +115,59 @@ def _linearise(f: Callable[[jax.Array], jax.Array], m: int,
 
 @functools.lru_cache(maxsize=256)
 def _jitted_linearisation(fn: Callable[..., jax.Array], spec: VariableSpec):
-    """``(args, probe) -> (sym F(0), sym dF/dd, finite, errors, scale)`` for
-    ``F = fn(unpack(d), args)``, jitted: the symmetric parts (:class:`CompiledLMI`), whether
-    both are finite, and the affinity test of :func:`_check_affine` at ``+-probe`` (its errors
-    and scale), so that the dense Jacobian is not walked again on the host.
+    """``(args, probe) -> (F(0), columns, F(probe), F(-probe))`` for ``F = fn(unpack(d), args)``,
+    jitted; ``columns`` holds one ``(var.size, *F.shape)`` array per variable, its rows the
+    derivatives of F in that variable's entries (:func:`_sparse_jacobian` reads them).
 
-    One ``jacfwd`` per variable: a variable's tangent then flows only through the terms it
-    enters (jacfwd in the flat ``d`` would push all ``m`` tangents through every term).
+    One batch of JVPs per variable: a variable's tangent then flows only through the terms it
+    enters (jacfwd in the flat ``d`` would push all ``m`` tangents through every term). Each
+    array is left in the layout the batch produces, so no transpose or concatenation of the
+    (mostly zero) dense Jacobian is made; symmetrising and the affinity test happen on its
+    sparse form.
     """
     def linearisation(args, probe):
         zero = spec.unpack(jnp.zeros(spec.size))
         f0 = jnp.asarray(fn(zero, args))
-        jacs = []
+        columns = []
         for var in spec.variables:
             def of_var(seg, var=var):
                 return jnp.asarray(fn({**zero, var.name: var.unpack(seg)}, args))
-            jacs.append(jax.jacfwd(of_var)(jnp.zeros(var.size)).reshape(*f0.shape, var.size))
-        jac = jnp.concatenate(jacs, axis=-1)
-        flat, f0_flat = jac.reshape(-1, spec.size), f0.reshape(-1)
-        errors = jnp.stack([jnp.max(jnp.abs(jnp.asarray(fn(spec.unpack(p), args)).reshape(-1)
-                                            - f0_flat - flat @ p)) for p in (probe, -probe)])
-        scale = 1.0 + jnp.max(jnp.abs(f0)) + jnp.max(jnp.abs(flat) @ jnp.abs(probe))
-        finite = jnp.all(jnp.isfinite(f0)) & jnp.all(jnp.isfinite(jac))
-        if f0.ndim == 2 and f0.shape[0] == f0.shape[1]:  # else compile_problem raises
-            f0, jac = 0.5 * (f0 + f0.T), 0.5 * (jac + jnp.swapaxes(jac, 0, 1))
-        return f0, jac, finite, errors, scale
+            tangent = lambda t, var=var: jax.jvp(of_var, (jnp.zeros(var.size),), (t,))[1]  # noqa: E731
+            columns.append(jax.vmap(tangent)(jnp.eye(var.size)))
+        probed = tuple(jnp.asarray(fn(spec.unpack(p), args)) for p in (probe, -probe))
+        return f0, tuple(columns), *probed
     return jax.jit(linearisation)
+
+
+def _sparse_jacobian(columns: Sequence[Any], rows: int) -> sp.csc_matrix:
+    """The Jacobian ``(rows, m)`` from the per-variable arrays of :func:`_jitted_linearisation`
+    (row ``r`` of a variable's array is the column of its ``r``-th entry, in C order)."""
+    row, col, data, start = [], [], [], 0
+    for block in columns:
+        block = np.asarray(block, dtype=np.float64).reshape(-1, rows)
+        flat = np.flatnonzero(block)
+        c, r = np.divmod(flat, rows)
+        row.append(r), col.append(c + start), data.append(block.reshape(-1)[flat])
+        start += block.shape[0]
+    col = np.concatenate(col) if col else np.zeros(0, dtype=np.int64)
+    indptr = np.searchsorted(col, np.arange(start + 1))  # col is sorted: flatnonzero's order
+    return sp.csc_matrix((np.concatenate(data) if data else np.zeros(0),
+                          np.concatenate(row) if row else np.zeros(0, dtype=np.int64), indptr),
+                         shape=(rows, start))
+
+
+def _symmetric_part(J: sp.csc_matrix, k: int) -> sp.csc_matrix:
+    """``(J + T J) / 2`` where ``T`` swaps rows ``i k + j`` and ``j k + i``: the coefficients of
+    ``sym F``; exact cancellations are dropped."""
+    coo = J.tocoo()
+    i, j = np.divmod(coo.row, k)
+    rows = np.concatenate([coo.row, j * k + i])
+    cols = np.concatenate([coo.col, coo.col])
+    half = 0.5 * np.concatenate([coo.data, coo.data])  # 0.5 a + 0.5 b == 0.5 (a + b) exactly
+    S = sp.csc_matrix((half, (rows, cols)), shape=J.shape)
+    S.eliminate_zeros()
+    S.sort_indices()
+    return S
 
 
 @functools.lru_cache(maxsize=256)
@@ -150,23 +177,33 @@ def jitted(fn: Callable[..., jax.Array]) -> Callable[..., jax.Array]:
     return jax.jit(fn)
 
 
-def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, np.ndarray]:
-    """The symmetric parts of F(0) and of the Jacobian of an LMI with ``args``, through
-    :func:`_jitted_linearisation`; raises as :func:`_linearise` does."""
+def _linearise_cached(lmi: LMI, spec: VariableSpec) -> tuple[np.ndarray, sp.csc_matrix]:
+    """The symmetric parts of F(0) and of the Jacobian (sparse, ``(k*k, m)``) of an LMI with
+    ``args``, through :func:`_jitted_linearisation`; raises as :func:`_linearise` does, and
+    :class:`ShapeError` where F is not square."""
     probe = np.random.default_rng(AFFINE_PROBE_SEED).standard_normal(spec.size)
     try:
         lin = _jitted_linearisation(lmi.fn, spec)
     except TypeError as exc:  # fn not hashable
         raise SettingError(f"expected a hashable fn for LMI {lmi.name!r} with args: {exc}") \
             from None
-    f0, jac, finite, errors, scale = stored_call(lin, (lmi.args, probe), (lmi.fn, spec))
+    f0, columns, *probed = stored_call(lin, (lmi.args, probe), (lmi.fn, spec))
+    f0 = np.asarray(f0, dtype=np.float64)
+    k = _check_square(lmi.name, f0.shape)
+    J = _sparse_jacobian(columns, k * k)  # rows in C order: i k + j
     what = f"LMI {lmi.name!r}"
-    if not bool(finite):
+    if not (np.all(np.isfinite(f0)) and np.all(np.isfinite(J.data))):
         raise SettingError(f"{what} or its Jacobian is not finite at d = 0")
-    err, scale = float(np.max(np.asarray(errors))), float(scale)
-    if not err <= AFFINE_RTOL * scale:
-        raise SettingError(_not_affine(what, err, scale))
-    return np.asarray(f0, dtype=np.float64), np.asarray(jac, dtype=np.float64)
+    for got, p in zip(probed, (probe, -probe)):
+        _check_affine(what, np.asarray(got, dtype=np.float64).reshape(-1), f0.reshape(-1), J, p)
+    return 0.5 * (f0 + f0.T), _symmetric_part(J, k)
+
+
+def _check_square(name: str, shape: tuple[int, ...]) -> int:
+    """``k`` of a ``(k, k)`` shape; raises :class:`ShapeError` for any other."""
+    if len(shape) != 2 or shape[0] != shape[1]:
+        raise ShapeError(f"expected LMI {name!r} to return a square matrix, got shape {shape}")
+    return shape[0]
 
 
 def _not_affine(what: str, err: float, scale: float) -> str:
@@ -175,9 +212,9 @@ def _not_affine(what: str, err: float, scale: float) -> str:
             f"expected <= {AFFINE_RTOL:g})")
 
 
-def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2: np.ndarray,
-                  p: np.ndarray) -> None:
-    scale = 1.0 + np.max(np.abs(f0)) + np.max(np.abs(jac2) @ np.abs(p))
+def _check_affine(what: str, got: np.ndarray, f0: np.ndarray, jac2, p: np.ndarray) -> None:
+    """Raises unless ``got = f0 + jac2 @ p`` to :data:`AFFINE_RTOL` (``jac2`` dense or sparse)."""
+    scale = 1.0 + np.max(np.abs(f0)) + np.max(abs(jac2) @ np.abs(p))
     err = float(np.max(np.abs(got - f0 - jac2 @ p)))
     if not err <= AFFINE_RTOL * scale:
         raise SettingError(_not_affine(what, err, scale))
@@ -204,24 +241,20 @@ def compile_problem(spec: VariableSpec, lmis: Sequence[LMI],
     compiled = []
     with jax.enable_x64(True):
         for lmi in lmis:
-            fn = lambda d, lmi=lmi: jnp.asarray(lmi.value(spec.unpack(d)))  # noqa: E731
-            shape = _out_shape(fn, m) if lmi.args is None else None
-            if shape is None:
-                f0, jac = _linearise_cached(lmi, spec)
-                shape = f0.shape
-            if len(shape) != 2 or shape[0] != shape[1]:
-                raise ShapeError(f"expected LMI {lmi.name!r} to return a square matrix, "
-                                 f"got shape {shape}")
-            if lmi.args is None:
+            if lmi.args is not None:
+                f0, A = _linearise_cached(lmi, spec)
+            else:
+                fn = lambda d, lmi=lmi: jnp.asarray(lmi.value(spec.unpack(d)))  # noqa: E731
+                k = _check_square(lmi.name, _out_shape(fn, m))
                 f0, jac = _linearise(fn, m, f"LMI {lmi.name!r}")
                 f0, jac = 0.5 * (f0 + f0.T), 0.5 * (jac + jac.transpose(1, 0, 2))
-            k = shape[0]
-            # jac is symmetric in its first two axes: row i k + j is row i + k j (order F)
-            compiled.append(CompiledLMI(lmi, f0, sp.csc_matrix(jac.reshape(k * k, m))))
+                # jac is symmetric in its first two axes: row i k + j is row i + k j (order F)
+                A = sp.csc_matrix(jac.reshape(k * k, m))
+            compiled.append(CompiledLMI(lmi, f0, A))
         c, c0 = None, 0.0
         if isinstance(objective, TraceObjective):  # one compiled linearisation for every weight
-            f0, jac = _linearise_cached(objective.as_lmi(spec), spec)
-            c, c0 = jac[0, 0], float(f0[0, 0])
+            f0, A = _linearise_cached(objective.as_lmi(spec), spec)
+            c, c0 = A.toarray()[0], float(f0[0, 0])
         elif objective is not None:
             obj = lambda d: jnp.asarray(objective(spec.unpack(d)))  # noqa: E731
             if _out_shape(obj, m) != ():

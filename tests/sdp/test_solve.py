@@ -1,5 +1,6 @@
 """Tests of the generic SDP machinery (specs, affine compiler, solve, a-posteriori check, JSON)."""
 
+import dataclasses
 import json
 import sys
 
@@ -135,11 +136,28 @@ def _random_lmis(rng):
             LMI("region", region, False, ">=0")]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_compiled_affine_map_equals_direct_evaluation(seed):
+@dataclasses.dataclass(frozen=True)
+class _WithArgs:
+    """An LMI function of ``(v, args)``: ``scale * fn(v)``, compiled through the jitted path."""
+
+    fn: object
+
+    def __call__(self, v, scale):
+        return scale * self.fn(v)
+
+
+def _with_args(lmi: LMI, scale=1.0) -> LMI:
+    return LMI(lmi.name, _WithArgs(lmi.fn), lmi.strict, lmi.sense, args=scale)
+
+
+@pytest.mark.parametrize("seed, args", [(0, False), (1, False), (2, False), (0, True),
+                                        (1, True)])
+def test_compiled_affine_map_equals_direct_evaluation(seed, args):
     rng = np.random.default_rng(seed)
     spec = _all_kinds_spec()
     lmis = _random_lmis(rng)
+    if args:  # the jitted, per-variable linearisation (with its sparse symmetric part)
+        lmis = [_with_args(lmi) for lmi in lmis]
     weight = rng.standard_normal((3, 3))
 
     def objective(v):
@@ -150,7 +168,7 @@ def test_compiled_affine_map_equals_direct_evaluation(seed):
         d = rng.standard_normal(spec.size) * 10.0
         values = spec.unpack(d)
         for lmi, comp in zip(lmis, compiled.lmis):
-            direct = np.asarray(lmi.fn(values))
+            direct = np.asarray(lmi.value(values))
             direct = 0.5 * (direct + direct.T)
             scale = 1.0 + np.max(np.abs(direct))
             np.testing.assert_allclose(comp.evaluate(d), direct, rtol=0, atol=COMPILE_RTOL * scale)
@@ -165,10 +183,22 @@ def test_compiled_affine_map_equals_direct_evaluation(seed):
     (lambda v: jnp.abs(v["P"]) - jnp.eye(2), "piecewise linear"),
     (lambda v: jnp.sin(v["P"]), "smooth nonlinear"),
 ])
-def test_non_affine_lmi_is_rejected_naming_the_constraint(fn, fragment):
+@pytest.mark.parametrize("args", [False, True])
+def test_non_affine_lmi_is_rejected_naming_the_constraint(fn, fragment, args):
     spec = VariableSpec.of(symmetric("P", 2))
+    lmis = [LMI("good", lambda v: v["P"], True), LMI("bad", fn, True)]
     with pytest.raises(SettingError, match=r"LMI 'bad' is not affine"):
-        compile_problem(spec, [LMI("good", lambda v: v["P"], True), LMI("bad", fn, True)])
+        compile_problem(spec, [_with_args(lmi) for lmi in lmis] if args else lmis)
+
+
+@pytest.mark.parametrize("args", [False, True])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_lmi_is_rejected_naming_the_constraint(bad, args):
+    spec = VariableSpec.of(symmetric("P", 2))
+    for fn in (lambda v: v["P"] + bad, lambda v: v["P"] * jnp.array([[1.0, bad], [bad, 1.0]])):
+        lmi = LMI("bad", fn, True)
+        with pytest.raises(SettingError, match=r"LMI 'bad' or its Jacobian is not finite"):
+            compile_problem(spec, [_with_args(lmi) if args else lmi])
 
 
 def _rectangular(v, args):
