@@ -2,12 +2,16 @@
 weights certified from scratch, validated, the trigger sweep, the figures and the summary.
 
 Only what this stage computes anew is reported: the training-time values stay in ``log.jsonl``.
+With ``--resume`` an interrupted final stage continues: what it finished for the same inputs
+(:func:`inputs_key`: the settings, ``best.npz``, the dataset and the imitation weights) is
+kept, each kept certificate only after it passes ``jaxverify check`` again.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import shutil
 import time
@@ -18,6 +22,8 @@ import numpy as np
 from jaxverify.cli._common import CLIError
 from jaxverify.cli._output import save_weights_atomic, write_json_atomic
 
+STATE = "final_state.json"
+"""The key of the inputs the final stage in ``--out`` started from (:func:`inputs_key`)."""
 FINAL_OUTPUTS = ("certificate.json", "certificate_imitation.json", "validation.json",
                  "pareto.json", "summary.json", "ellipses.png", "pareto.png", "training.png")
 """What the final stage writes besides the weights; an earlier final stage's go when this one
@@ -68,14 +74,96 @@ def _log_records(path: Path) -> list[dict]:
     return records
 
 
-def _summary_row(name: str, cert, mse: float, sent: dict | None, validation) -> dict:
+def inputs_key(cfg: dict, out: Path) -> str:
+    """sha256 of what the final stage's results depend on: the settings and the bytes of
+    ``best.npz``, the dataset and the imitation weights in ``out``."""
+    digest = hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode())
+    for path in [out / "best.npz", out / "dataset.npz",
+                 *sorted(p for p in (out / "imitation").rglob("*") if p.is_file())]:
+        digest.update(str(path.relative_to(out)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def resumable(out: Path) -> bool:
+    """Whether ``out`` holds a final stage that ``--resume`` can continue."""
+    return (out / STATE).is_file()
+
+
+def _kept_state(out: Path, key: str) -> bool:
+    """Whether the final stage in ``out`` started from the inputs of ``key``."""
+    try:
+        return json.loads((out / STATE).read_text()).get("key") == key
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _kept_certificate(path: Path, net):
+    """The certificate in ``path`` if it is readable and passes ``jaxverify check`` against
+    ``net`` (or is a failed status, which claims nothing), else None."""
+    from jaxverify.certificates import Certificate, check_certificate
+    from jaxverify.errors import JaxVerifyError
+
+    try:
+        doc = json.loads(path.read_text())
+        cert = Certificate.from_json_dict(doc)
+    except (OSError, ValueError, TypeError, KeyError, JaxVerifyError):
+        return None
+    if not cert.verified:
+        return cert
+    return cert if check_certificate(cert, net, doc=doc).ok else None
+
+
+def _kept_validation(out: Path, cert) -> str | None:
+    """The outcome line of a finished validation in ``out`` (with its figure), else None."""
+    if not cert.verified or not (out / "ellipses.png").is_file():
+        return None
+    try:
+        doc = json.loads((out / "validation.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or doc.get("interrupted") is not False:
+        return None
+    return _outcome(bool(doc.get("survived")), doc.get("failures") or [])
+
+
+def _kept_points(out: Path, net) -> list:
+    """The points of an interrupted sweep in ``pareto.json``: those without a certificate, and
+    those whose certificate passes ``jaxverify check`` again (:func:`_kept_certificate`)."""
+    from jaxverify.training import ParetoPoint
+
+    fields = {f.name for f in dataclasses.fields(ParetoPoint)}
+    try:
+        rows = json.loads((out / "pareto.json").read_text())["points"]
+    except (OSError, ValueError, TypeError, KeyError):
+        return []
+    points = []
+    for row in rows if isinstance(rows, list) else []:
+        try:
+            point = ParetoPoint(**{k: v for k, v in row.items() if k in fields and
+                                   k != "certificate"})
+        except (TypeError, AttributeError):
+            continue
+        if row.get("certificate") is not None:
+            cert = _kept_certificate(out / row["certificate"], net)
+            if cert is None or not cert.verified:
+                continue
+            point = dataclasses.replace(point, certificate=cert.to_json_dict())
+        points.append(point)
+    return points
+
+
+def _outcome(survived: bool, failures) -> str:
+    return "survived" if survived else "FAILED: " + "; ".join(failures)
+
+
+def _summary_row(name: str, cert, mse: float, sent: dict | None, validation: str | None) -> dict:
     return {"network": name, "status": cert.status.value, "sound": cert.sound,
             "area": None if cert.ellipsoid is None else cert.ellipsoid.area,
             "trace_P1": None if cert.ellipsoid is None else float(np.trace(cert.P1)),
             "mse": mse, "transmissions_per_2000": None if sent is None else sent["mean"],
             "fraction_of_checks": None if sent is None else sent["fraction_of_checks"],
-            "validation": None if validation is None else
-            ("survived" if validation.survived else "FAILED: " + "; ".join(validation.failures))}
+            "validation": validation}
 
 
 class _NoStop:
@@ -87,18 +175,19 @@ class _NoStop:
 
 
 def final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop=None,
-          executor=None) -> bool:
+          executor=None, resume: bool = False) -> bool:
     """Runs the final stage; True iff the final certificate is verified and its validation
     survived. In float64 throughout: the certificate's bounds (IBP, sectors) must be those
     that ``jaxverify check`` recomputes from the saved weights. ``stop``: the command's
     interrupt flag (``check()``, ``deferred()``), checked between the parts. ``executor``:
     where the validation's Monte-Carlo chunks and the trigger sweep's members run (None:
-    here)."""
+    here). ``resume``: keep what an earlier final stage in ``out`` finished from the same
+    inputs (module docstring); otherwise, or if the inputs changed, start anew."""
     import jax
 
     with jax.enable_x64(True):
         return _final(cfg, out, cert_settings, settings, network_loader,
-                      _NoStop() if stop is None else stop, executor)
+                      _NoStop() if stop is None else stop, executor, resume)
 
 
 def _pareto_row(point, out: Path) -> dict:
@@ -115,7 +204,7 @@ def _pareto_row(point, out: Path) -> dict:
 
 
 def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
-           executor=None) -> bool:
+           executor=None, resume: bool = False) -> bool:
     import jax
     import jax.numpy as jnp
 
@@ -152,27 +241,46 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     net, theta, start = _best_network(cfg, out)
     imitation = network_loader(cfg, out / "imitation")
     records = _log_records(out / "log.jsonl")
-    with stop.deferred():
-        for name in FINAL_OUTPUTS:
-            (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / "pareto", ignore_errors=True)  # the sweep's certificates
-        save_weights_atomic(net, out / "weights")
-        save_weights_atomic(net, out / "weights.npz")
+    inputs = inputs_key(cfg, out)
+    kept = resume and _kept_state(out, inputs) and (out / "weights.npz").is_file()
+    if resume and not kept:
+        print("final stage: its inputs changed since it was interrupted (or it never "
+              "started); starting it anew")
+    if not kept:
+        with stop.deferred():
+            for name in (*FINAL_OUTPUTS, STATE):
+                (out / name).unlink(missing_ok=True)
+            shutil.rmtree(out / "pareto", ignore_errors=True)  # the sweep's certificates
+            save_weights_atomic(net, out / "weights")
+            save_weights_atomic(net, out / "weights.npz")
+            write_json_atomic(out / STATE, {"key": inputs})
     cert_settings = dataclasses.replace(cert_settings, delta_rho=start)  # searched, if it was
     trained = trained_settings(theta, cert_settings, settings)
-    cert = certify(net, trained, weights_path=out / "weights")
-    write_json_atomic(out / "certificate.json", cert.to_json_dict())
-    print(f"final certificate (from scratch): {cert.status.value}, area "
-          f"{None if cert.ellipsoid is None else round(cert.ellipsoid.area, 4)}")
-    stop.check()
-    cert0 = certify(imitation, cert_settings, weights_path=out / "imitation")
-    write_json_atomic(out / "certificate_imitation.json", cert0.to_json_dict())
-    print(f"imitation-only certificate: {cert0.status.value}, area "
-          f"{None if cert0.ellipsoid is None else round(cert0.ellipsoid.area, 4)}")
-    stop.check()
+
+    def certificate(name: str, network, setting, path: Path, what: str):
+        got = _kept_certificate(out / name, network) if kept else None
+        again = got is not None
+        if not again:
+            got = certify(network, setting, weights_path=path)
+            write_json_atomic(out / name, got.to_json_dict())
+        print(f"{what}: {got.status.value}, area "
+              f"{None if got.ellipsoid is None else round(got.ellipsoid.area, 4)}"
+              + (" (kept from the interrupted run, checked again)" if again else ""))
+        stop.check()
+        return got
+
+    cert = certificate("certificate.json", net, trained, out / "weights",
+                       "final certificate (from scratch)")
+    cert0 = certificate("certificate_imitation.json", imitation, cert_settings,
+                        out / "imitation", "imitation-only certificate")
     key = jax.random.key(cfg["seed"])
-    report, sent, sent0 = None, None, None
-    if cert.verified:
+    sent, sent0 = None, None
+    outcome = _kept_validation(out, cert) if kept else None
+    if outcome is not None:
+        print(f"validation (kept from the interrupted run): {outcome}")
+        sent = transmissions(cert, net, key=key)
+    elif cert.verified:
+        (out / "ellipses.png").unlink(missing_ok=True)
         try:
             with jax.enable_x64(True):
                 report = validate_certificate(cert, trained.loop(), net, key=key,
@@ -186,16 +294,16 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
                 write_json_atomic(out / "validation.json", exc.report.to_json_dict())
             raise KeyboardInterrupt from None
         write_json_atomic(out / "validation.json", report.to_json_dict())
-        print("validation: " + ("survived" if report.survived
-                                else "FAILED: " + "; ".join(report.failures)))
-        stop.check()
-        sent = transmissions(cert, net, key=key)
+        outcome = _outcome(report.survived, report.failures)
+        print(f"validation: {outcome}")
         fig = plot_validation(**figure_data(report, cert, net))
         if cert0.verified:
             from jaxverify.plots import add_ellipse
 
             add_ellipse(fig.axes[0], cert0.P1, label="imitation only")
-        save_figure(fig, out / "ellipses.png")
+        save_figure(fig, out / "ellipses.png")  # with validation.json: what a resume keeps
+        stop.check()
+        sent = transmissions(cert, net, key=key)
     if cert0.verified:
         sent0 = transmissions(cert0, imitation, key=key)
     stop.check()
@@ -211,17 +319,24 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
             rows_of[id(point)] = _pareto_row(point, out)
             write_pareto([], False)
 
+    finished = _kept_points(out, net) if kept else []
+    for point in finished:
+        rows_of[id(point)] = _pareto_row(point, out)
+    if finished:
+        print(f"trigger sweep: {len(finished)} points kept from the interrupted run")
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
                           xi_ratios=cfg["pareto_xi_ratios"], key=key,
                           weights_path=out / "weights", on_point=keep,
-                          progress=lambda done, total: stop.check(), executor=executor)
+                          progress=lambda done, total: stop.check(), executor=executor,
+                          kept=finished)
+    rows_of = {id(p): rows_of[id(p)] for p in points}  # the sweep's order
     front = pareto_front(points)
     write_pareto(front, True)
     save_figure(plot_pareto(points, front), out / "pareto.png")
     if records:
         save_figure(plot_training(records), out / "training.png")
     rows = [_summary_row("imitation only", cert0, mse(imitation), sent0, None),
-            _summary_row("certified training", cert, mse(net), sent, report)]
+            _summary_row("certified training", cert, mse(net), sent, outcome)]
     if cert0.verified:  # how much the training changed the controller where it was certified
         from jaxverify.network import forward
         from jaxverify.validation.sampling import chol_factor, unit_ball
@@ -241,4 +356,4 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     for row in rows:
         print("  " + ", ".join(f"{k} {f'{v:.6g}' if isinstance(v, float) else v}"
                                for k, v in row.items()))  # 6 digits: an MSE of 2e-7 is not 0
-    return bool(cert.verified and report is not None and report.survived)
+    return bool(cert.verified and outcome == "survived")

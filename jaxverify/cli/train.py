@@ -11,7 +11,9 @@ Stages (``--stage``, default ``all``), each reading what the earlier ones wrote 
 * ``final``: the best weights certified anew -> ``weights/``, ``weights.npz``,
   ``certificate.json``, ``certificate_imitation.json`` (the imitation-only network, for the
   comparison), ``validation.json``, ``pareto.json``, ``summary.json`` and the figures
-  ``training.png``, ``ellipses.png``, ``pareto.png``.
+  ``training.png``, ``ellipses.png``, ``pareto.png``; ``final_state.json`` keys its inputs, so
+  that ``--resume`` continues an interrupted final stage, keeping the certificates (checked
+  again), a finished validation and the trigger sweep's finished points.
 
 Settings come from the defaults, then ``--quick``'s, then ``--config FILE.toml`` (keys named as
 the flags, ``-`` or ``_``), then the flags. A training-time value is never reported as a
@@ -228,7 +230,9 @@ def add_parser(sub) -> None:
     p.add_argument("--quick", action="store_true",
                    help="small network, few steps, small validation (about 2 min)")
     p.add_argument("--resume", action="store_true",
-                   help="continue certified training from --out's checkpoint")
+                   help="continue certified training from --out's checkpoint, and an "
+                        "interrupted final stage from what it finished (the same inputs "
+                        "only; its certificates are checked again)")
     for name, parse, default, quick, text in SETTINGS:
         hint = f" (default {default!r}" + ("" if quick is None else f", --quick {quick!r}") + ")"
         p.add_argument("--" + name.replace("_", "-"), dest=name, type=str, default=None,
@@ -787,8 +791,14 @@ _INPUTS = {"imitate": (("dataset.npz", "expert"),),
 def _check_inputs(out: Path, first: str, resume: bool) -> None:
     """The first stage's inputs are in ``out`` (checked before ``out`` is made); else a
     :class:`CLIError` saying which stage to run."""
-    if resume and not ((out / "checkpoint.msgpack").is_file()
-                       and (out / "checkpoint.json").is_file()):
+    if resume and first == "final":
+        from jaxverify.cli._train_final import STATE, resumable
+
+        if not resumable(out):
+            raise CLIError("--resume", f"expected a final stage to continue in {out} ({STATE}), "
+                                       f"got none; drop --resume to run it")
+    elif resume and not ((out / "checkpoint.msgpack").is_file()
+                         and (out / "checkpoint.json").is_file()):
         raise CLIError("--resume", f"expected a checkpoint in {out} (checkpoint.msgpack and "
                                    f"checkpoint.json), got none")
     for name, stage in _INPUTS.get(first, ()):
@@ -804,6 +814,9 @@ def _stopped(out: Path, stop: _Interrupts, stage: str | None) -> str:
     if stop.checkpoint_steps:
         done += (f"; the checkpoint keeps every finished certified step (this run: "
                  f"{stop.checkpoint_steps}); --resume continues")
+    elif stage == "final":
+        done += ("; --stage final --resume continues the final stage, keeping its certificates, "
+                 "a finished validation and the trigger sweep's finished points")
     return f"train stopped{'' if stage is None else ' in the ' + stage + ' stage'}; {done}"
 
 
@@ -813,10 +826,10 @@ def run(args) -> int:
         try:
             cfg = resolve(args)
             executor = executor_from_args(args)  # Ray missing: one line, before any work
-            if args.resume and args.stage not in ("certified", "all"):
-                raise CLIError("--resume", f"expected --stage certified or all (--resume "
-                                           f"continues the certified stage), got --stage "
-                                           f"{args.stage}")
+            if args.resume and args.stage not in ("certified", "final", "all"):
+                raise CLIError("--resume", f"expected --stage certified, final or all (--resume "
+                                           f"continues the certified stage, then the final "
+                                           f"one), got --stage {args.stage}")
             out = _out_dir(args.out)
             stages = STAGES if args.stage == "all" else (args.stage,)
             if args.resume and args.stage == "all":
@@ -844,7 +857,7 @@ def run(args) -> int:
 
                     with executor:
                         ok = final(cfg, out, _cert_settings(cfg), certified_settings(cfg),
-                                   _network, stop=stop, executor=executor)
+                                   _network, stop=stop, executor=executor, resume=args.resume)
                     stop.finished.append(stage)
                     print(f"train: done in {time.perf_counter() - t0:.0f} s -> {out}")
                     return 0 if ok else EXIT_NEGATIVE

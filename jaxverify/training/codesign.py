@@ -112,13 +112,19 @@ class ParetoPoint:
     certificate: dict | None = None
 
 
+def _member_setting(cert: CertificateSettings, scale: float,
+                    ratio: float | None) -> CertificateSettings:
+    """A sweep member's settings: ``eps1, eps2`` of ``cert`` times ``scale`` (capped at 1)."""
+    return dataclasses.replace(cert, eps1=min(1.0, cert.eps1 * scale),
+                               eps2=min(1.0, cert.eps2 * scale), xi_ratio=ratio)
+
+
 def _sweep_member(net: Network, cert: CertificateSettings, options, states: int, key,
                   objective: str, weights_path, member: tuple[int, float, float | None]
                   ) -> ParetoPoint:
     """Member ``(i, eps scale, xi_ratio)`` of :func:`pareto_sweep`, wherever it runs."""
     i, scale, ratio = member
-    setting = dataclasses.replace(cert, eps1=min(1.0, cert.eps1 * scale),
-                                  eps2=min(1.0, cert.eps2 * scale), xi_ratio=ratio)
+    setting = _member_setting(cert, scale, ratio)
     c = certify(net, setting, objective=objective, options=options, weights_path=weights_path)
     if not c.verified:
         return ParetoPoint(setting.eps1, setting.eps2, ratio, c.status.value, None, None, None)
@@ -132,7 +138,7 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
                  objective: str = "logdet", options: SolverOptions | None = None,
                  weights_path=None, progress: Callable[[int, int], None] | None = None,
                  on_point: Callable[[ParetoPoint], None] | None = None,
-                 executor=None) -> list[ParetoPoint]:
+                 executor=None, kept: Sequence[ParetoPoint] = ()) -> list[ParetoPoint]:
     """Every ``(eps scale, xi_ratio)``: ``eps1, eps2`` of ``cert`` times the scale (capped at
     1), certified from scratch for ``objective`` (that of the final certificate, :func:`certify`;
     ``weights_path`` recorded in each) and simulated (:func:`transmissions`, member ``i``'s
@@ -140,16 +146,30 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
     (:mod:`jaxverify.executor`; None: here, one after the other); the points come back in the
     sweep's order, the same whatever the executor; ``on_point(point)``, then ``progress(done,
     total)`` after each (``train`` keeps each point as it comes, so that an interrupted sweep
-    keeps the finished ones)."""
+    keeps the finished ones). ``kept``: points an interrupted sweep of the same network and
+    settings finished (``train --resume``); a member with their ``eps1, eps2, xi_ratio`` is
+    taken from them, not computed again (nor passed to ``on_point``)."""
     members = [(i, s, r) for i, (s, r) in enumerate((s, r) for s in eps_scales
                                                     for r in xi_ratios)]
+    have = {(p.eps1, p.eps2, p.xi_ratio): p for p in kept}
+
+    def kept_point(member):
+        setting = _member_setting(cert, member[1], member[2])
+        return have.get((setting.eps1, setting.eps2, setting.xi_ratio))
+
     task = functools.partial(_sweep_member, net, cert, options, states, key, objective,
                              weights_path)
+    todo = [m for m in members if kept_point(m) is None]
+    computed = iter((LocalExecutor() if executor is None else executor).map(task, todo)
+                    if todo else ())
     rows = []
-    for point in (LocalExecutor() if executor is None else executor).map(task, members):
+    for member in members:
+        point = kept_point(member)
+        if point is None:
+            point = next(computed)
+            if on_point is not None:
+                on_point(point)
         rows.append(point)
-        if on_point is not None:
-            on_point(point)
         if progress is not None:
             progress(len(rows), len(members))
     return rows

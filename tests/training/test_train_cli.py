@@ -38,6 +38,18 @@ def _interrupt_call(monkeypatch, module, name: str, n: int) -> None:
     monkeypatch.setattr(module, name, interrupted)
 
 
+def _count_calls(monkeypatch, module, name: str) -> list:
+    """``module.name`` counted: the list grows by one per call."""
+    real, calls = getattr(module, name), []
+
+    def counted(*args, **kw):
+        calls.append(1)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(module, name, counted)
+    return calls
+
+
 def _lines(path):
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -58,7 +70,7 @@ def test_quick_training_grows_the_certified_area(quick_run, capsys):
     for name in ("dataset.npz", "dataset.json", "imitation/W1.csv", "weights/W1.csv",
                  "weights.npz", "certificate.json", "certificate_imitation.json",
                  "validation.json", "pareto.json", "training.png", "ellipses.png", "pareto.png",
-                 "checkpoint.msgpack", "best.npz"):
+                 "checkpoint.msgpack", "best.npz", "final_state.json"):
         assert (out / name).exists(), name
     code, text, _ = run_cli(capsys, "check", str(out / "certificate.json"))
     assert code == 0, text
@@ -103,13 +115,14 @@ def test_ctrl_c_keeps_the_checkpoint_and_resume_continues(quick_run, tmp_path, m
                        else pytest.approx(want, rel=1e-6)), key
 
 
-def test_ctrl_c_in_the_trigger_sweep_keeps_the_finished_points(quick_run, tmp_path,
-                                                              monkeypatch, capsys):
+def test_ctrl_c_in_the_final_stage_keeps_what_it_finished_and_resume_continues(
+        quick_run, tmp_path, monkeypatch, capsys):
     import jaxverify.training.codesign as codesign
 
     _, done = quick_run
     out = tmp_path / "run"
     shutil.copytree(done, out)
+    real_member = codesign._sweep_member
     _interrupt_call(monkeypatch, codesign, "_sweep_member", 2)
     code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final")
     assert code == 130 and "Traceback" not in err
@@ -121,6 +134,50 @@ def test_ctrl_c_in_the_trigger_sweep_keeps_the_finished_points(quick_run, tmp_pa
     if sweep["points"][0]["status"] == "verified":
         code, text, _ = run_cli(capsys, "check", str(out / sweep["points"][0]["certificate"]))
         assert code == 0, text
+    assert "--stage final --resume continues" in err
+
+    # --resume continues: the certificates (checked again), the validation and the finished
+    # point are kept; an altered certificate is not believed, but computed again
+    import jaxverify.training
+    import jaxverify.validation
+
+    imitation = json.loads((out / "certificate_imitation.json").read_text())
+    imitation["P"][0][0] *= 1.5
+    (out / "certificate_imitation.json").write_text(json.dumps(imitation))
+    monkeypatch.setattr(codesign, "_sweep_member", real_member)
+    certified, members, validations = (_count_calls(monkeypatch, module, name) for module, name in
+                                       ((jaxverify.training, "certify"),
+                                        (codesign, "_sweep_member"),
+                                        (jaxverify.validation, "validate_certificate")))
+    code, text, _ = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final",
+                            "--resume")
+    assert code == 0, text
+    assert len(certified) == 1 and len(validations) == 0  # the imitation's certificate only
+    assert len(members) == len(first["points"]) - 1
+    assert "kept from the interrupted run, checked again" in text
+    resumed = json.loads((out / "pareto.json").read_text())
+    assert resumed["complete"] is True and resumed["points"] == first["points"]
+    assert (json.loads((out / "summary.json").read_text())["rows"]
+            == json.loads((done / "summary.json").read_text())["rows"])
+    assert (json.loads((out / "certificate_imitation.json").read_text())["P"]
+            == json.loads((done / "certificate_imitation.json").read_text())["P"])
+
+
+def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_path,
+                                                              monkeypatch, capsys):
+    import jaxverify.training
+
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    key = json.loads((out / "final_state.json").read_text())["key"]
+    _interrupt_call(monkeypatch, jaxverify.training, "certify", 1)
+    code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final",
+                              "--resume", "--validate-samples", "300")
+    assert code == 130 and "Traceback" not in err
+    assert "starting it anew" in text
+    assert not (out / "pareto.json").exists() and not (out / "certificate.json").exists()
+    assert json.loads((out / "final_state.json").read_text())["key"] != key
 
 
 @pytest.mark.parametrize("argv, config, flag", [
