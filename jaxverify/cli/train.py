@@ -172,11 +172,12 @@ def _text(value) -> str:
 def _expected(parse, default) -> str:
     """What a setting's flag takes, for the error of a value that does not parse."""
     like = "" if default is None else f" like {_text(default)}"
+    listed = "" if default is None else f",{like}"  # after "or none"
     return {int: f"an integer{like}", float: f"a number{like}",
-            _flag: "true or false", _ratio: f"a number or none,{like}",
+            _flag: "true or false", _ratio: f"a number or none{listed}",
             _ints: f"comma-separated integers{like}",
             _floats: f"comma-separated numbers{like}",
-            _ratios: f"comma-separated numbers or none,{like}",
+            _ratios: f"comma-separated numbers or none{listed}",
             str: f"a string{like}"}.get(parse, f"a value{like}")
 
 

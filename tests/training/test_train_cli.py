@@ -280,3 +280,9 @@ def test_init_weights_of_other_widths_are_refused(quick_run, tmp_path, capsys):
     code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "imitate",
                            "--widths", "16,16", "--init-weights", str(done / "imitation"))
     assert code == 2 and "16" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_expected_value_is_named_without_a_dangling_comma():
+    assert train_cli._expected(train_cli._ratio, None) == "a number or none"
+    assert train_cli._expected(train_cli._ratio, 1.5) == "a number or none, like 1.5"
+    assert train_cli._expected(train_cli._ratios, None) == "comma-separated numbers or none"
