@@ -267,15 +267,16 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
               f"{None if got.ellipsoid is None else round(got.ellipsoid.area, 4)}"
               + (" (kept from the interrupted run, checked again)" if again else ""))
         stop.check()
-        return got
+        return got, again
 
-    cert = certificate("certificate.json", net, trained, out / "weights",
-                       "final certificate (from scratch)")
-    cert0 = certificate("certificate_imitation.json", imitation, cert_settings,
-                        out / "imitation", "imitation-only certificate")
+    cert, cert_kept = certificate("certificate.json", net, trained, out / "weights",
+                                  "final certificate (from scratch)")
+    cert0, _ = certificate("certificate_imitation.json", imitation, cert_settings,
+                           out / "imitation", "imitation-only certificate")
     key = jax.random.key(cfg["seed"])
     sent, sent0 = None, None
-    outcome = _kept_validation(out, cert) if kept else None
+    # a validation is kept with the certificate it validated, never for one computed anew
+    outcome = _kept_validation(out, cert) if cert_kept else None
     if outcome is not None:
         print(f"validation (kept from the interrupted run): {outcome}")
         sent = transmissions(cert, net, key=key)

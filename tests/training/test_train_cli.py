@@ -163,6 +163,27 @@ def test_ctrl_c_in_the_final_stage_keeps_what_it_finished_and_resume_continues(
             == json.loads((done / "certificate_imitation.json").read_text())["P"])
 
 
+def test_a_final_certificate_computed_anew_is_validated_anew(quick_run, tmp_path, monkeypatch,
+                                                            capsys):
+    import jaxverify.validation
+
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    doc = json.loads((out / "certificate.json").read_text())
+    doc["P"][0][0] *= 1.5  # no longer what the check rebuilds
+    (out / "certificate.json").write_text(json.dumps(doc))
+    _interrupt_call(monkeypatch, jaxverify.validation, "validate_certificate", 1)
+    code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final",
+                              "--resume")
+    assert code == 130 and "Traceback" not in err  # the validation ran again (and was stopped)
+    lines = {line.split(":")[0]: line for line in text.splitlines() if ": " in line}
+    assert "kept" not in lines["final certificate (from scratch)"]  # computed anew
+    assert "kept from the interrupted run" in lines["imitation-only certificate"]
+    assert (json.loads((out / "certificate.json").read_text())["P"]
+            == json.loads((done / "certificate.json").read_text())["P"])
+
+
 def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_path,
                                                               monkeypatch, capsys):
     import jaxverify.training
