@@ -127,9 +127,10 @@ def _kept_validation(out: Path, cert) -> str | None:
     return _outcome(bool(doc.get("survived")), doc.get("failures") or [])
 
 
-def _kept_points(out: Path, net) -> list:
-    """The points of an interrupted sweep in ``pareto.json``: those without a certificate, and
-    those whose certificate passes ``jaxverify check`` again (:func:`_kept_certificate`)."""
+def _kept_points(out: Path, net) -> list[tuple]:
+    """``(point, row)`` of an interrupted sweep's points in ``pareto.json`` (the row as
+    written there): those without a certificate, and those whose certificate passes
+    ``jaxverify check`` again (:func:`_kept_certificate`)."""
     from jaxverify.training import ParetoPoint
 
     fields = {f.name for f in dataclasses.fields(ParetoPoint)}
@@ -149,7 +150,7 @@ def _kept_points(out: Path, net) -> list:
             if cert is None or not cert.verified:
                 continue
             point = dataclasses.replace(point, certificate=cert.to_json_dict())
-        points.append(point)
+        points.append((point, row))
     return points
 
 
@@ -279,7 +280,6 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     outcome = _kept_validation(out, cert) if cert_kept else None
     if outcome is not None:
         print(f"validation (kept from the interrupted run): {outcome}")
-        sent = transmissions(cert, net, key=key)
     elif cert.verified:
         (out / "ellipses.png").unlink(missing_ok=True)
         try:
@@ -304,6 +304,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
             add_ellipse(fig.axes[0], cert0.P1, label="imitation only")
         save_figure(fig, out / "ellipses.png")  # with validation.json: what a resume keeps
         stop.check()
+    if cert.verified:
         sent = transmissions(cert, net, key=key)
     if cert0.verified:
         sent0 = transmissions(cert0, imitation, key=key)
@@ -321,15 +322,15 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
             write_pareto([], False)
 
     finished = _kept_points(out, net) if kept else []
-    for point in finished:
-        rows_of[id(point)] = _pareto_row(point, out)
+    for point, row in finished:  # their certificates are in pareto/ already
+        rows_of[id(point)] = row
     if finished:
         print(f"trigger sweep: {len(finished)} points kept from the interrupted run")
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
                           xi_ratios=cfg["pareto_xi_ratios"], key=key,
                           weights_path=out / "weights", on_point=keep,
                           progress=lambda done, total: stop.check(), executor=executor,
-                          kept=finished)
+                          kept=[point for point, _ in finished])
     rows_of = {id(p): rows_of[id(p)] for p in points}  # the sweep's order
     front = pareto_front(points)
     write_pareto(front, True)

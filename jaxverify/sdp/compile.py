@@ -149,10 +149,9 @@ def _sparse_jacobian(columns: Sequence[Any], rows: int) -> sp.csc_matrix:
         c, r = np.divmod(flat, rows)
         row.append(r), col.append(c + start), data.append(block.reshape(-1)[flat])
         start += block.shape[0]
-    col = np.concatenate(col) if col else np.zeros(0, dtype=np.int64)
+    col = np.concatenate(col)  # compile_problem refuses a problem without variables
     indptr = np.searchsorted(col, np.arange(start + 1))  # col is sorted: flatnonzero's order
-    return sp.csc_matrix((np.concatenate(data) if data else np.zeros(0),
-                          np.concatenate(row) if row else np.zeros(0, dtype=np.int64), indptr),
+    return sp.csc_matrix((np.concatenate(data), np.concatenate(row), indptr),
                          shape=(rows, start))
 
 

@@ -159,12 +159,12 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
 
     task = functools.partial(_sweep_member, net, cert, options, states, key, objective,
                              weights_path)
-    todo = [m for m in members if kept_point(m) is None]
+    found = [kept_point(m) for m in members]
+    todo = [m for m, point in zip(members, found) if point is None]
     computed = iter((LocalExecutor() if executor is None else executor).map(task, todo)
                     if todo else ())
     rows = []
-    for member in members:
-        point = kept_point(member)
+    for point in found:
         if point is None:
             point = next(computed)
             if on_point is not None:
