@@ -118,6 +118,10 @@ SETTINGS = (
     ("mse_budget", _ratio, 1.5, None, "certified: hold MSE <= this x the imitation MSE by "
                                       "dual ascent (none: the loss MSE + lam * term)"),
     ("mse_floor", float, 1e-4, None, "certified: the smallest MSE budget (RMS 0.01 in u)"),
+    ("mse_constraint", str, "dual", None, "certified: how the MSE budget is held: dual "
+                                          "(ascent on the MSE's weight in the loss) or "
+                                          "projection (each step projected onto the "
+                                          "linearised budget)"),
     ("lam_infeasible", float, 10.0, None, "certified: weight of phase 1's t* when no "
                                           "certificate exists"),
     ("learning_rate", float, 3e-3, 1e-3, "certified: Adam step size on the weights"),
@@ -300,6 +304,9 @@ def _check(cfg: dict) -> None:
     if cfg["saturation"] not in ("model", "generalized"):
         raise CLIError("--saturation", f"expected model or generalized, got "
                                        f"{cfg['saturation']!r}")
+    if cfg["mse_constraint"] not in ("dual", "projection"):
+        raise CLIError("--mse-constraint", f"expected dual or projection, got "
+                                           f"{cfg['mse_constraint']!r}")
     if cfg["term"] not in ("logdet", "trace"):
         raise CLIError("--term", f"expected logdet or trace, got {cfg['term']!r}")
     if cfg["activation"] not in ACTIVATIONS:
@@ -626,6 +633,7 @@ def certified_settings(cfg: dict):
     return CertifiedSettings(steps=cfg["steps"], lam=cfg["lam"],
                              lam_infeasible=cfg["lam_infeasible"],
                              mse_budget=cfg["mse_budget"], mse_floor=cfg["mse_floor"],
+                             mse_constraint=cfg["mse_constraint"],
                              learning_rate=cfg["learning_rate"],
                              settings_learning_rate=cfg["settings_learning_rate"],
                              term=cfg["term"],

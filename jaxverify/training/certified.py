@@ -3,7 +3,8 @@ the trigger's ``eps1, eps2`` (issue 12; DESIGN.md, "one JAX definition of each L
 
 Loss at step k::
 
-    L(theta) = w_k * MSE(theta) / MSE_0 + lam * v(theta)      (mse_budget set, the default)
+    L(theta) = w_k * MSE(theta) / MSE_0 + lam * v(theta)      (mse_budget, "dual": the default)
+    L(theta) = lam * v(theta), the step projected onto MSE <= B  (mse_budget, "projection")
     L(theta) = MSE(theta) + lam * v(theta)                    (mse_budget None)
 
 with ``v`` the certificate term: ``log det P_1`` of the event-triggered certificate (Theorem 1,
@@ -12,7 +13,13 @@ sound profile) when one exists at ``theta`` (smaller is a larger ellipse: area
 budget ``b`` the imitation error is a constraint ``MSE <= B = max(b MSE_0, mse_floor)``
 (``MSE_0`` at the start) held by dual ascent on its weight,
 ``w_{k+1} = max(0, w_k + (MSE_k - B) / MSE_0')`` with ``MSE_0' = B / b``: the certificate grows
-along directions that cost little imitation. The floor matters when the imitation is all but
+along directions that cost little imitation. Adam's momentum carries that weight's pull past the
+budget (the MSE falls well below ``B`` for some steps after each time it binds), so
+``mse_constraint="projection"`` holds the budget instead: each weight step ``dW`` (Adam's, of
+``lam * v`` alone) is projected onto the linearised budget, ``dW - c grad MSE`` with the least
+``c >= 0`` such that ``MSE + <grad MSE, dW - c grad MSE> <= B``, then brought back within ``B``
+by Newton steps on the MSE where its curvature left it above (``_project_onto_budget``): the
+step slides along the budget once it binds. The floor matters when the imitation is all but
 exact (MSE ~1e-6 on the pendulum's MPC data): one Adam step alone moves the MSE further. The gradient of
 ``v`` comes from the duals (:mod:`jaxverify.training.sensitivity`). ``log det`` is concave in
 ``P_1``; as in :mod:`jaxverify.certificates.objectives` each solve minimises the tangent
@@ -52,6 +59,7 @@ from jaxverify.training.sensitivity import gradient_function, phase1, sensitivit
 TERMS = ("logdet", "trace")
 REGION_RADII = ("shared", "per-neuron")
 SATURATIONS = ("model", "generalized")
+MSE_CONSTRAINTS = ("dual", "projection")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +140,9 @@ class CertifiedSettings:
             docstring); None for the fixed loss ``MSE + lam v``.
         mse_floor: the smallest budget (1e-4: an RMS change of 0.01 in u, 1.4 % of the
             pendulum's u_max).
+        mse_constraint: how the budget is held: ``"dual"`` (ascent on the MSE's weight) or
+            ``"projection"`` (each step projected onto the linearised budget; module
+            docstring).
         learning_rate: Adam's step size on the weights.
         settings_learning_rate: Adam's step size on ``log eps`` and ``log delta_rho``.
         term: ``"logdet"`` (the area) or ``"trace"``.
@@ -149,6 +160,7 @@ class CertifiedSettings:
     lam_infeasible: float = 10.0
     mse_budget: float | None = 1.5
     mse_floor: float = 1e-4
+    mse_constraint: str = "dual"
     learning_rate: float = 3e-3
     settings_learning_rate: float = 0.03
     term: str = "logdet"
@@ -169,6 +181,9 @@ class CertifiedSettings:
         check_real("learning_rate", self.learning_rate, lo=0.0, strict_lo=True)
         check_real("settings_learning_rate", self.settings_learning_rate, lo=0.0)
         check_real("retry_shrink", self.retry_shrink, lo=0.0, hi=1.0, strict_lo=True)
+        if self.mse_constraint not in MSE_CONSTRAINTS:
+            raise SettingError(f"expected mse_constraint in {MSE_CONSTRAINTS}, got "
+                               f"{self.mse_constraint!r}")
         if self.region_radii not in REGION_RADII:
             raise SettingError(f"expected region_radii in {REGION_RADII}, got "
                                f"{self.region_radii!r}")
@@ -269,6 +284,48 @@ def mse_budget(reference: float, settings: CertifiedSettings) -> float | None:
 def mse_scale(reference: float, settings: CertifiedSettings) -> float:
     """``MSE_0' = budget / mse_budget``, the MSE's unit in the loss."""
     return max(mse_budget(reference, settings) / settings.mse_budget, 1e-12)
+
+
+def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget: float,
+                         mse_grad: Callable[[dict], tuple], restorations: int = 5,
+                         halvings: int = 10) -> tuple[dict, dict]:
+    """``new`` with its weight step ``dW = new - old`` held within the MSE budget (``value`` and
+    ``grads``: the MSE and its gradient at ``old``; ``mse_grad``: theta -> both), and how.
+
+    1. The step is projected onto the linearised budget: ``dW - c grad MSE`` with the least
+       ``c >= 0`` such that ``value + <grad MSE, dW - c grad MSE> <= budget``.
+    2. The linearisation misses the MSE's curvature: while the MSE is above the budget, a Newton
+       step on ``MSE = (1 - 1e-3) budget`` along the gradient there, at most ``restorations``.
+    3. If the MSE is still above the budget and ``old`` was within it, the step is halved
+       towards ``old`` (``alpha``), at most ``halvings`` times, and dropped (``alpha = 0``)
+       after that.
+    """
+    def moved(weights):
+        return {**new, "weights": weights}
+
+    norm2 = sum(float(jnp.vdot(g, g)) for g in grads)
+    predicted = value + sum(float(jnp.vdot(g, n - o))
+                            for g, n, o in zip(grads, new["weights"], old["weights"]))
+    shift = max(0.0, (predicted - budget) / norm2) if norm2 > 0.0 else 0.0
+    trial = moved([w - shift * g for w, g in zip(new["weights"], grads)])
+    how = {"mse_projection": shift, "mse_restorations": 0, "mse_step": 1.0}
+    for _ in range(restorations):
+        m, g = mse_grad(trial)
+        g2 = sum(float(jnp.vdot(gi, gi)) for gi in g["weights"])
+        if float(m) <= budget or g2 == 0.0:
+            break
+        step = (float(m) - (1.0 - 1e-3) * budget) / g2
+        trial = moved([w - step * gi for w, gi in zip(trial["weights"], g["weights"])])
+        how["mse_restorations"] += 1
+    if value > budget or float(mse_grad(trial)[0]) <= budget:
+        return trial, how
+    for k in range(1, halvings + 1):
+        how["mse_step"] = alpha = 0.5 ** k
+        shorter = moved([o + alpha * (t - o) for o, t in zip(old["weights"], trial["weights"])])
+        if float(mse_grad(shorter)[0]) <= budget:
+            return shorter, how
+    how["mse_step"] = 0.0
+    return moved(list(old["weights"])), how
 
 
 def _area(P1: np.ndarray) -> float:
@@ -376,8 +433,11 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     mse_value = float(mse_value)
     reference = mse_value if math.isnan(float(state.mse_reference)) else float(state.mse_reference)
     weight = float(state.mse_weight)
+    project = settings.mse_budget is not None and settings.mse_constraint == "projection"
     if settings.mse_budget is None:
         factor, next_mse_weight = 1.0, weight
+    elif project:  # the budget is held by the projection below, not in the loss
+        factor, next_mse_weight = 0.0, weight
     else:
         scale_mse = mse_scale(reference, settings)  # MSE_0': the budget is b * MSE_0'
         factor = weight / scale_mse
@@ -395,10 +455,16 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
              **({"sat_b0": 0.0} if "sat_b0" in theta else {})}
     theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
                                    rates)
+    if project:
+        theta, how = _project_onto_budget(state.theta, theta, mse_value, mse_grads["weights"],
+                                          mse_budget(reference, settings), mse_grad)
+        record.update(how)
+    else:
+        record["mse_weight"] = weight
     if b0_next is not None:
         theta = {**theta, "sat_b0": b0_next}
     at = trained_settings(state.theta, cert, settings)
-    record.update(mse=mse_value, mse_weight=weight, term=float(term),
+    record.update(mse=mse_value, term=float(term),
                   loss=factor * mse_value + scale * term,
                   eps1=at.eps1, eps2=at.eps2, delta_rho=at.delta_rho, exact_duals=sens.exact, dual_residual=sens.dual_residual,
                   solve_s=t1 - t0, sensitivity_s=t2 - t1, step_s=time.perf_counter() - t0,

@@ -111,3 +111,18 @@ def test_generalized_saturation_carries_its_linearisation_point():
     assert records[-1]["area"] > records[0]["area"]
     with pytest.raises(SettingError, match="saturation"):
         CertificateSettings(saturation="loose")
+
+
+def test_projection_holds_the_mse_budget_at_every_step():
+    # The start imitates exactly (MSE 0), so the budget is the floor; the dual weight lets the
+    # MSE past it, the projection moves each step back within it and the area still grows.
+    budget = 2e-5
+    settings = CertifiedSettings(steps=6, lam=0.05, learning_rate=1e-2, mse_floor=budget)
+    _, dual = _run(settings)
+    state, projected = _run(dataclasses.replace(settings, mse_constraint="projection"))
+    assert max(r["mse"] for r in dual) > budget
+    assert all(r["mse"] <= budget for r in projected[1:])
+    assert any(r["mse_projection"] > 0 for r in projected)
+    assert projected[-1]["area"] > 1.02 * projected[0]["area"]
+    with pytest.raises(SettingError, match="mse_constraint"):
+        CertifiedSettings(mse_constraint="penalty")

@@ -224,6 +224,7 @@ def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_pat
     (["--g", "1"], None, "--g"),
     (["--xi-ratio", "nan"], None, "--xi-ratio"),
     (["--mse-budget", "0"], None, "--mse-budget"),
+    (["--mse-constraint", "penalty"], None, "--mse-constraint"),
     (["--settings-learning-rate", "-1"], None, "--settings-learning-rate"),
     (["--activation", "foo"], None, "--activation"),
     (["--box", "inf,1"], None, "--box"),
