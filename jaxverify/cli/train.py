@@ -120,8 +120,8 @@ SETTINGS = (
     ("mse_floor", float, 1e-4, None, "certified: the smallest MSE budget (RMS 0.01 in u)"),
     ("mse_constraint", str, "dual", None, "certified: how the MSE budget is held: dual "
                                           "(ascent on the MSE's weight in the loss) or "
-                                          "projection (each step projected onto the "
-                                          "linearised budget)"),
+                                          "projection (that, and each step projected onto "
+                                          "the budget: the MSE never exceeds it)"),
     ("lam_infeasible", float, 10.0, None, "certified: weight of phase 1's t* when no "
                                           "certificate exists"),
     ("learning_rate", float, 3e-3, 1e-3, "certified: Adam step size on the weights"),

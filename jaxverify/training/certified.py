@@ -3,8 +3,7 @@ the trigger's ``eps1, eps2`` (issue 12; DESIGN.md, "one JAX definition of each L
 
 Loss at step k::
 
-    L(theta) = w_k * MSE(theta) / MSE_0 + lam * v(theta)      (mse_budget, "dual": the default)
-    L(theta) = lam * v(theta), the step projected onto MSE <= B  (mse_budget, "projection")
+    L(theta) = w_k * MSE(theta) / MSE_0 + lam * v(theta)      (mse_budget set, the default)
     L(theta) = MSE(theta) + lam * v(theta)                    (mse_budget None)
 
 with ``v`` the certificate term: ``log det P_1`` of the event-triggered certificate (Theorem 1,
@@ -15,11 +14,12 @@ budget ``b`` the imitation error is a constraint ``MSE <= B = max(b MSE_0, mse_f
 ``w_{k+1} = max(0, w_k + (MSE_k - B) / MSE_0')`` with ``MSE_0' = B / b``: the certificate grows
 along directions that cost little imitation. Adam's momentum carries that weight's pull past the
 budget (the MSE falls well below ``B`` for some steps after each time it binds), so
-``mse_constraint="projection"`` holds the budget instead: each weight step ``dW`` (Adam's, of
-``lam * v`` alone) is projected onto the linearised budget, ``dW - c grad MSE`` with the least
-``c >= 0`` such that ``MSE + <grad MSE, dW - c grad MSE> <= B``, then brought back within ``B``
-by Newton steps on the MSE where its curvature left it above (``_project_onto_budget``): the
-step slides along the budget once it binds. The floor matters when the imitation is all but
+``mse_constraint="projection"`` also holds the budget at every step: each weight step ``dW``
+(Adam's, of the same loss) is projected onto the linearised budget, ``dW - c grad MSE`` with the
+least ``c >= 0`` such that ``MSE + <grad MSE, dW - c grad MSE> <= B``, then brought back within
+``B`` by Newton steps on the MSE where its curvature left it above (``_project_onto_budget``).
+The MSE then never exceeds ``B``, ``w`` falls to 0 after the first steps, and the step slides
+along the budget once it binds. The floor matters when the imitation is all but
 exact (MSE ~1e-6 on the pendulum's MPC data): one Adam step alone moves the MSE further. The gradient of
 ``v`` comes from the duals (:mod:`jaxverify.training.sensitivity`). ``log det`` is concave in
 ``P_1``; as in :mod:`jaxverify.certificates.objectives` each solve minimises the tangent
@@ -141,7 +141,7 @@ class CertifiedSettings:
         mse_floor: the smallest budget (1e-4: an RMS change of 0.01 in u, 1.4 % of the
             pendulum's u_max).
         mse_constraint: how the budget is held: ``"dual"`` (ascent on the MSE's weight) or
-            ``"projection"`` (each step projected onto the linearised budget; module
+            ``"projection"`` (that, and each step projected onto the budget; module
             docstring).
         learning_rate: Adam's step size on the weights.
         settings_learning_rate: Adam's step size on ``log eps`` and ``log delta_rho``.
@@ -436,8 +436,6 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     project = settings.mse_budget is not None and settings.mse_constraint == "projection"
     if settings.mse_budget is None:
         factor, next_mse_weight = 1.0, weight
-    elif project:  # the budget is held by the projection below, not in the loss
-        factor, next_mse_weight = 0.0, weight
     else:
         scale_mse = mse_scale(reference, settings)  # MSE_0': the budget is b * MSE_0'
         factor = weight / scale_mse
@@ -455,12 +453,11 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
              **({"sat_b0": 0.0} if "sat_b0" in theta else {})}
     theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
                                    rates)
+    record["mse_weight"] = weight
     if project:
         theta, how = _project_onto_budget(state.theta, theta, mse_value, mse_grads["weights"],
                                           mse_budget(reference, settings), mse_grad)
         record.update(how)
-    else:
-        record["mse_weight"] = weight
     if b0_next is not None:
         theta = {**theta, "sat_b0": b0_next}
     at = trained_settings(state.theta, cert, settings)
