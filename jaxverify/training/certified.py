@@ -309,15 +309,16 @@ def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget
     shift = max(0.0, (predicted - budget) / norm2) if norm2 > 0.0 else 0.0
     trial = moved([w - shift * g for w, g in zip(new["weights"], grads)])
     how = {"mse_projection": shift, "mse_restorations": 0, "mse_step": 1.0}
-    for _ in range(restorations):
+    while True:  # at most `restorations` Newton steps; `m` is the MSE at `trial` after it
         m, g = mse_grad(trial)
+        m = float(m)
         g2 = sum(float(jnp.vdot(gi, gi)) for gi in g["weights"])
-        if float(m) <= budget or g2 == 0.0:
+        if m <= budget or g2 == 0.0 or how["mse_restorations"] == restorations:
             break
-        step = (float(m) - (1.0 - 1e-3) * budget) / g2
+        step = (m - (1.0 - 1e-3) * budget) / g2
         trial = moved([w - step * gi for w, gi in zip(trial["weights"], g["weights"])])
         how["mse_restorations"] += 1
-    if value > budget or float(mse_grad(trial)[0]) <= budget:
+    if value > budget or m <= budget:
         return trial, how
     for k in range(1, halvings + 1):
         how["mse_step"] = alpha = 0.5 ** k
@@ -453,7 +454,6 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
              **({"sat_b0": 0.0} if "sat_b0" in theta else {})}
     theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
                                    rates)
-    record["mse_weight"] = weight
     if project:
         theta, how = _project_onto_budget(state.theta, theta, mse_value, mse_grads["weights"],
                                           mse_budget(reference, settings), mse_grad)
@@ -461,7 +461,7 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     if b0_next is not None:
         theta = {**theta, "sat_b0": b0_next}
     at = trained_settings(state.theta, cert, settings)
-    record.update(mse=mse_value, term=float(term),
+    record.update(mse=mse_value, mse_weight=weight, term=float(term),
                   loss=factor * mse_value + scale * term,
                   eps1=at.eps1, eps2=at.eps2, delta_rho=at.delta_rho, exact_duals=sens.exact, dual_residual=sens.dual_residual,
                   solve_s=t1 - t0, sensitivity_s=t2 - t1, step_s=time.perf_counter() - t0,

@@ -119,7 +119,7 @@ def test_projection_holds_the_mse_budget_at_every_step():
     budget = 2e-5
     settings = CertifiedSettings(steps=6, lam=0.05, learning_rate=1e-2, mse_floor=budget)
     _, dual = _run(settings)
-    state, projected = _run(dataclasses.replace(settings, mse_constraint="projection"))
+    _, projected = _run(dataclasses.replace(settings, mse_constraint="projection"))
     assert max(r["mse"] for r in dual) > budget
     assert all(r["mse"] <= budget for r in projected[1:])
     assert any(r["mse_projection"] > 0 for r in projected)
