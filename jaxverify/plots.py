@@ -209,15 +209,15 @@ def plot_roa(certificates, path=None, W1=None, phi: float | None = None, labels=
 def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, roa_valid_mask=None,
                     roa_box=None, x=None, transmitted=None, W1=None, p_bar=None,
                     phi: float | None = None, counterexamples=None, title: str = "",
-                    margin: float = 1.3, nu_row=None, state_names=None):
+                    margin: float = 1.3, nu_row=None, state_names=None, inscribed_P1=None):
     """A validated certificate in the ``(x1, x2)`` plane (2-D states only).
 
     Draws the certified ellipse ``x^T P1 x = 1``, the empirical RoA grid (valid points
     green, the other converged points light green, the others light red), the grid's box
     (dash-dotted), sample trajectories with their transmission instants
     (dots) and initial states (open circles), the region lines ``|W1_j x| = p_bar_j``
-    (dashed), the range lines ``|x1| = phi`` (dotted) and counterexample initial states (red
-    crosses).
+    (dashed), the range lines ``|x1| = phi`` (dotted), counterexample initial states (red
+    crosses) and the largest centred ellipse inside the valid set (dashed).
 
     Args:
         P1: ``(2, 2)`` the certified ellipsoid.
@@ -236,6 +236,8 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, roa_valid_ma
         counterexamples: ``(k, 2)`` initial states of failing runs; None or empty: none.
         title: the axes title.
         margin: axes extent as a multiple of the ellipse's extent (without a grid).
+        inscribed_P1: ``(2, 2)`` the largest centred ellipse ``x^T P x = 1`` inside the valid
+            set (:mod:`jaxverify.validation.inscribed`); None: not drawn.
 
     Raises:
         ShapeError: an argument does not fit a 2-D state.
@@ -273,6 +275,10 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, roa_valid_ma
         W1 = np.asarray(W1, np.float64)
         if W1.ndim != 2 or W1.shape[1] != 2:
             raise ShapeError(f"expected W1 of shape (a1, 2) for a 2-D plot, got {W1.shape}")
+    if inscribed_P1 is not None:
+        inscribed_P1 = np.asarray(inscribed_P1, np.float64)
+        if inscribed_P1.shape != (2, 2):
+            raise ShapeError(f"expected inscribed_P1 of shape (2, 2), got {inscribed_P1.shape}")
     from matplotlib.patches import Patch
 
     fig = _figure((6.4, 5.2))
@@ -319,6 +325,11 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, roa_valid_ma
                     label="transmissions" if k == 0 else None)
             ax.plot(x[k, 0, 0], x[k, 0, 1], "o", mfc="none", ms=5, color=line.get_color())
     ax.plot(ell[:, 0], ell[:, 1], color="k", lw=1.8, label="certified $x^T P_1 x = 1$")
+    if inscribed_P1 is not None:
+        big = _ellipse_points(inscribed_P1)
+        ax.plot(big[:, 0], big[:, 1], color="#1f5fa8", lw=1.4, ls="--",
+                label=f"largest centred ellipse in the valid set (area "
+                      f"{np.pi / np.sqrt(np.linalg.det(inscribed_P1)):.3g})")
     if W1 is not None and p_bar is not None:
         bar = np.broadcast_to(np.asarray(p_bar, np.float64), (W1.shape[0],))
         _region_lines(ax, W1, bar, xlim, ylim, color="0.4", lw=0.6, ls="--", alpha=0.6,

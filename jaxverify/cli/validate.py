@@ -208,12 +208,21 @@ def _roa_line(roa: dict) -> str:
     def num(x):
         return "n/a" if x is None else f"{x:.4g}"
 
+    def ellipse(e, what):
+        return (f"; largest centred ellipse in {what} {num(e['area'])}"
+                f"{' (box_limited)' if e['box_limited'] else ''}")
+
     box = ", ".join(f"[{lo:.3g}, {hi:.3g}]" for lo, hi in roa["box"])
-    return (f"empirical RoA: valid area {num(roa['valid_area'])} (converged area "
+    line = (f"empirical RoA: valid area {num(roa['valid_area'])} (converged area "
             f"{num(roa['converged_area'])}), certified/valid {num(roa['certified_to_empirical'])}"
-            f", certified/converged {num(roa['certified_to_converged'])}; box {box} after "
-            f"{roa['rounds']} rounds, box_limited {roa['box_limited']}, valid_box_limited "
-            f"{roa['valid_box_limited']}")
+            f", certified/converged {num(roa['certified_to_converged'])}")
+    if roa.get("inscribed") is not None:
+        line += (ellipse(roa["inscribed"], "the valid set") + ", certified/that "
+                 + num(roa["certified_to_inscribed"]))
+    if roa.get("range_inscribed") is not None:
+        line += ellipse(roa["range_inscribed"], "the converged set within the IQC range")
+    return (f"{line}; box {box} after {roa['rounds']} rounds, box_limited {roa['box_limited']}"
+            f", valid_box_limited {roa['valid_box_limited']}")
 
 
 def _run(args) -> int:

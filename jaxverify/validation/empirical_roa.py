@@ -15,6 +15,13 @@ The valid set is the empirical counterpart of what the certificate claims (conve
 the region its bounds assume*); ``certified_to_empirical`` compares the ellipsoid with it,
 ``certified_to_converged`` with the converged set.
 
+**Largest centred ellipses** (two states only, :mod:`jaxverify.validation.inscribed`): the
+largest ellipse centred at the origin inside the valid set (``inscribed``; the most a
+quadratic certificate with these bounds' premises could certify, ``certified_to_inscribed``
+the certificate's share of it) and inside the converged points that keep the IQC's range
+(``range_inscribed``: the most any quadratic certificate with this IQC could certify, whatever
+its bounds of the network).
+
 **Growing box.** A fixed box around the ellipsoid may lie inside the region of attraction:
 every point converges and the ratio measures the box. Starting from ``ROA_BOX_SCALE`` times the
 ellipsoid's bounding box, each round simulates the grid's boundary (its outer ring of points,
@@ -40,6 +47,7 @@ from jaxverify._progress import progress_line
 from jaxverify.certificates.result import Ellipsoid
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.executor import LocalExecutor
+from jaxverify.validation.inscribed import InscribedEllipse, largest_centred_ellipse
 from jaxverify.simulate import CONVERGE_TOL
 from jaxverify.validation.monte_carlo import (
     DIVERGE_BOUND,
@@ -83,6 +91,9 @@ class EmpiricalRoA:
     first), ``rounds`` how often it grew, ``max_box`` its cap; ``box_limited``: converged points
     on the final box's boundary, ``valid_box_limited``: valid points on a face of it that is
     not the IQC's range ``|nu| = nu_bound`` (the valid set cannot extend past those).
+    ``inscribed`` and ``range_inscribed``: the largest centred ellipses (module docstring;
+    None when ``n != 2``, when the box does not hold the origin, and ``range_inscribed`` when
+    the range is not checked), ``certified_to_inscribed`` the certified area over the first's.
     """
 
     axes: tuple = dataclasses.field(repr=False)
@@ -107,6 +118,9 @@ class EmpiricalRoA:
     rounds: int
     boxes: tuple = dataclasses.field(repr=False)
     max_box: np.ndarray | None = dataclasses.field(repr=False)
+    inscribed: InscribedEllipse | None = None
+    range_inscribed: InscribedEllipse | None = None
+    certified_to_inscribed: float | None = None
     seconds: float = 0.0
 
     def to_json_dict(self) -> dict:
@@ -125,6 +139,10 @@ class EmpiricalRoA:
                 "box_limited": self.box_limited, "valid_box_limited": self.valid_box_limited,
                 "rounds": self.rounds, "boxes": [b.tolist() for b in self.boxes],
                 "max_box": None if self.max_box is None else self.max_box.tolist(),
+                "inscribed": None if self.inscribed is None else self.inscribed.to_json_dict(),
+                "range_inscribed": (None if self.range_inscribed is None
+                                    else self.range_inscribed.to_json_dict()),
+                "certified_to_inscribed": self.certified_to_inscribed,
                 "seconds": self.seconds}
 
 
@@ -369,6 +387,14 @@ def _result(ell, axes, box, conv, inside, bad, checks, grid, n, boxes, cap, phi,
     def ratio(a):
         return ell.volume / a if a > 0 else None
 
+    def inscribed(member):
+        if n != 2 or not np.all((box[:, 0] <= 0) & (box[:, 1] >= 0)):
+            return None
+        return largest_centred_ellipse(axes, member.reshape((grid,) * n), limit_faces=past)
+
+    inside_valid = inscribed(valid)
+    inside_range = None if "x1_range" not in checks else inscribed(conv & ~bad["x1_range"])
+
     return EmpiricalRoA(
         axes=axes, box=box, mask=conv.reshape((grid,) * n), fraction=float(conv.mean()),
         area=v_area, certified_area=ell.volume, certified_to_empirical=ratio(v_area),
@@ -378,5 +404,7 @@ def _result(ell, axes, box, conv, inside, bad, checks, grid, n, boxes, cap, phi,
         ellipse_not_valid=int((inside & conv & ~valid).sum()), valid_checks=checks,
         invalid_counts={k: int((conv & bad[k]).sum()) for k in checks},
         box_limited=bool(limited.any()), valid_box_limited=bool(valid_limited.any()),
-        rounds=len(boxes) - 1, boxes=tuple(boxes), max_box=cap,
+        rounds=len(boxes) - 1, boxes=tuple(boxes), max_box=cap, inscribed=inside_valid,
+        range_inscribed=inside_range,
+        certified_to_inscribed=None if inside_valid is None else ratio(inside_valid.area),
         seconds=time.perf_counter() - t0)

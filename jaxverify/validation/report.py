@@ -286,6 +286,7 @@ def figure_data(report: ValidationReport, cert: Certificate, net, loop=None) -> 
             "roa_mask": None if roa is None else roa.mask,
             "roa_valid_mask": None if roa is None else roa.valid_mask,
             "roa_box": None if roa is None else roa.box,
+            "inscribed_P1": None if roa is None or roa.inscribed is None else roa.inscribed.P1,
             "x": None if tr is None else tr.x,
             "transmitted": None if tr is None else tr.transmitted,
             "W1": np.asarray(net.weights[0]) if hidden else None,

@@ -218,3 +218,24 @@ def test_json_round_trip(square):
     X = _grid_points(roa)
     assert not np.any(roa.valid_mask.ravel() & (np.abs(X[:, 0]) > 0.5))
     assert doc["box_limited"] is False and doc["valid_box_limited"] is False
+
+
+def test_largest_centred_ellipses(square):
+    """The square loop's RoA is the square |x_i| < 1: the largest centred ellipse in it is the
+    unit disc. With phi = 0.5 the valid set is the strip |x1| <= 0.5 of it, whose largest
+    centred ellipse has semi-axes 0.5 and 1; the range set (converged, |x1| <= phi) is the
+    same strip; the strip's faces at the IQC's range do not make it box-limited."""
+    loop, net, P1, edge = square
+    roa = empirical_roa(loop, net, Periodic(1), P1, grid=41, steps=STEPS)
+    h = max(a[1] - a[0] for a in roa.axes)
+    assert roa.range_inscribed is None  # the range is not checked
+    assert np.pi * edge**2 * (1 - 1e-3) <= roa.inscribed.area <= np.pi * (edge + h) ** 2
+    assert roa.certified_to_inscribed == pytest.approx(roa.certified_area / roa.inscribed.area)
+    strip = empirical_roa(loop, net, Periodic(1), P1, grid=41, steps=STEPS, phi=0.5)
+    h = max(a[1] - a[0] for a in strip.axes)
+    for e in (strip.inscribed, strip.range_inscribed):
+        assert np.pi * 0.5 * edge * (1 - 1e-3) <= e.area <= np.pi * (0.5 + h) * (edge + h)
+        assert e.box_limited is False
+    doc = json.loads(json.dumps(strip.to_json_dict(), allow_nan=False))
+    assert doc["inscribed"]["area"] == strip.inscribed.area
+    np.testing.assert_array_equal(doc["range_inscribed"]["P1"], strip.range_inscribed.P1)
