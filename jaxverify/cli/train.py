@@ -503,8 +503,10 @@ def _expert(cfg: dict, out: Path, stop: _Interrupts) -> None:
                                 f"{cfg['samples']}, --expert {cfg['expert']})") from None
     with stop.deferred():
         save_dataset(ds, out / "dataset")
-    print(f"expert: {ds.size} states with an action, {ds.infeasible_count} infeasible of "
-          f"{ds.requested} ({time.perf_counter() - t0:.1f} s) -> {out / 'dataset.npz'}")
+    failed = {k: v for k, v in ds.settings.get("status_counts", {}).items() if k != "optimal"}
+    why = "".join(f", {v} {k}" for k, v in sorted(failed.items()))
+    print(f"expert: {ds.size} states with an action, {ds.infeasible_count} without one{why}, "
+          f"of {ds.requested} ({time.perf_counter() - t0:.1f} s) -> {out / 'dataset.npz'}")
 
 
 def _load_dataset(out: Path):
@@ -620,6 +622,10 @@ def _mse_function(cfg: dict, ds):
 _FINAL_KEYS = ("validate_samples", "validate_steps", "grid", "falsify_starts",
                "falsify_iterations", "pareto_eps_scales", "pareto_xi_ratios")
 _TRAINING_KEYS = tuple(n for n in _NAMES if n not in _FINAL_KEYS)
+_BEFORE_THE_SETTING = {"mse_constraint": "dual"}
+"""What a checkpoint written before a setting existed did, for ``--resume`` to compare with:
+``--mse-constraint`` came with ``projection``; before it, the budget was always held by the
+dual weight."""
 CERTIFIED_OUTPUTS = ("log.jsonl", "checkpoint.msgpack", "checkpoint.json", "best.npz",
                      "delta_rho_search.json")
 """What the certified stage writes; a fresh (not ``--resume``) certified stage removes an earlier
@@ -702,12 +708,13 @@ def _certified(cfg: dict, out: Path, resume: bool, stop: _Interrupts) -> None:
         template = initial_state(net, cert, settings)
     if resume:
         state, meta = _read_checkpoint(out, template)
-        changed = sorted(k for k in config if json.dumps(meta["config"].get(k)) !=
+        saved = {**_BEFORE_THE_SETTING, **meta["config"]}
+        changed = sorted(k for k in config if json.dumps(saved.get(k)) !=
                          json.dumps(config[k], default=list))
         changed = [k for k in changed if k != "steps"]
         if changed:
             what = "; ".join(f"--{k.replace('_', '-')} {_setting_text(config[k])} (checkpoint: "
-                             f"{_setting_text(meta['config'].get(k))})" for k in changed)
+                             f"{_setting_text(saved.get(k))})" for k in changed)
             raise CLIError("--resume", f"expected the settings of the checkpoint, got {what}; "
                                        f"drop --resume to start anew")
         if settings.steps < int(state.step):

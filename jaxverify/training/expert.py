@@ -19,6 +19,7 @@ with the initial state a ``cp.Parameter`` (DPP): it is compiled once and re-solv
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable
 
 import jax
@@ -174,7 +175,9 @@ class MPC:
             raise ShapeError(f"expected an initial state of shape {(n,)}, got {x0.shape}")
         self.x0.value = x0
         try:
-            self.problem.solve(solver=self.settings.solver)
+            with warnings.catch_warnings():  # "Solution may be inaccurate": the status says so
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=self.settings.solver)
             status = str(self.problem.status)
         except cp.error.SolverError as exc:
             status = f"solver_error: {exc}".splitlines()[0]

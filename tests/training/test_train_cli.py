@@ -308,3 +308,37 @@ def test_the_expected_value_is_named_without_a_dangling_comma():
     assert train_cli._expected(train_cli._ratio, None) == "a number or none"
     assert train_cli._expected(train_cli._ratio, 1.5) == "a number or none, like 1.5"
     assert train_cli._expected(train_cli._ratios, None) == "comma-separated numbers or none"
+
+
+def test_resume_refuses_other_settings_and_reads_an_older_checkpoint(quick_run, tmp_path,
+                                                                     capsys):
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                           "certified", "--resume", "--mse-constraint", "projection")
+    assert code == 2 and "--mse-constraint projection (checkpoint: dual)" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    # a checkpoint from before --mse-constraint existed held the budget by the dual weight
+    meta = json.loads((out / "checkpoint.json").read_text())
+    del meta["config"]["mse_constraint"]
+    (out / "checkpoint.json").write_text(json.dumps(meta))
+    code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                              "certified", "--resume")
+    assert code == 0 and f"resuming at step {QUICK_STEPS}" in text, err
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                           "certified", "--resume", "--mse-constraint", "projection")
+    assert code == 2 and "--mse-constraint projection (checkpoint: dual)" in err
+
+
+def test_the_expert_line_counts_the_states_without_an_action_by_status(tmp_path, capsys):
+    out = tmp_path / "expert"
+    code, text, err = run_cli(capsys, "train", "--stage", "expert", "--out", str(out),
+                              "--samples", "300", "--phi", "2", "--box", "2,6")
+    assert code == 0, err
+    counts = json.loads((out / "dataset.json").read_text())["settings"]["status_counts"]
+    line = next(t for t in text.splitlines() if t.startswith("expert: "))
+    without = 300 - counts["optimal"]
+    assert without > 0 and f"{without} without one, " in line
+    for status, count in counts.items():
+        assert (f", {count} {status}" in line) == (status != "optimal"), line
