@@ -154,6 +154,16 @@ def _kept_points(out: Path, net) -> list[tuple]:
     return points
 
 
+def _print_roa(roa: dict | None) -> None:
+    """The final certificate's empirical RoA line, as ``validate`` prints it: its valid and
+    converged areas and the largest centred ellipses (how far training is from the most a
+    quadratic certificate could have)."""
+    if roa is not None:
+        from jaxverify.cli.validate import roa_line
+
+        print(f"  {roa_line(roa)}")
+
+
 def _outcome(survived: bool, failures) -> str:
     return "survived" if survived else "FAILED: " + "; ".join(failures)
 
@@ -280,6 +290,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     outcome = _kept_validation(out, cert) if cert_kept else None
     if outcome is not None:
         print(f"validation (kept from the interrupted run): {outcome}")
+        _print_roa(json.loads((out / "validation.json").read_text()).get("empirical_roa"))
     elif cert.verified:
         (out / "ellipses.png").unlink(missing_ok=True)
         try:
@@ -297,6 +308,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
         write_json_atomic(out / "validation.json", report.to_json_dict())
         outcome = _outcome(report.survived, report.failures)
         print(f"validation: {outcome}")
+        _print_roa(None if report.empirical_roa is None else report.empirical_roa.to_json_dict())
         fig = plot_validation(**figure_data(report, cert, net))
         if cert0.verified:
             from jaxverify.plots import add_ellipse

@@ -203,8 +203,9 @@ def _parse_max_box(text: str | None):
     return pairs
 
 
-def _roa_line(roa: dict) -> str:
-    """The summary line of the empirical RoA (its JSON dict)."""
+def roa_line(roa: dict) -> str:
+    """The summary line of the empirical RoA (its JSON dict); ``train``'s final stage prints
+    it too."""
     def num(x):
         return "n/a" if x is None else f"{x:.4g}"
 
@@ -285,7 +286,7 @@ def _run(args) -> int:
         print(f"  premise {name}: {item['count']} ({item['fraction']})")
     print(f"  alpha < 0: {out['alpha_negative']}")
     if out.get("empirical_roa"):
-        print(_roa_line(out["empirical_roa"]))
+        print(roa_line(out["empirical_roa"]))
     if out["diagnosis"] is not None:
         counts = ", ".join(f"{k} {v}" for k, v in out["diagnosis_summary"].items())
         print(f"proof diagnosis of {len(out['diagnosis'])} examples: "

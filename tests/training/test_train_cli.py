@@ -124,8 +124,14 @@ def test_ctrl_c_in_the_final_stage_keeps_what_it_finished_and_resume_continues(
     shutil.copytree(done, out)
     real_member = codesign._sweep_member
     _interrupt_call(monkeypatch, codesign, "_sweep_member", 2)
-    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final")
+    code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final")
     assert code == 130 and "Traceback" not in err
+    # the validation's empirical RoA line, as validate prints it, with the largest ellipses
+    from jaxverify.cli.validate import roa_line
+
+    roa = json.loads((out / "validation.json").read_text())["empirical_roa"]
+    line = f"  {roa_line(roa)}"
+    assert line in text.splitlines() and "largest centred ellipse in the valid set" in line
     sweep = json.loads((out / "pareto.json").read_text())
     assert sweep["complete"] is False and len(sweep["points"]) == 1  # the first member's
     first = json.loads((done / "pareto.json").read_text())
@@ -155,6 +161,7 @@ def test_ctrl_c_in_the_final_stage_keeps_what_it_finished_and_resume_continues(
     assert len(certified) == 1 and len(validations) == 0  # the imitation's certificate only
     assert len(members) == len(first["points"]) - 1
     assert "kept from the interrupted run, checked again" in text
+    assert line in text.splitlines()  # the kept validation's line
     resumed = json.loads((out / "pareto.json").read_text())
     assert resumed["complete"] is True and resumed["points"] == first["points"]
     assert (json.loads((out / "summary.json").read_text())["rows"]
