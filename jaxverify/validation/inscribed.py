@@ -9,7 +9,8 @@ whatever its bounds, multipliers or solver: the fair yardstick of a certificate'
 (the set itself is not an ellipse, so ``certified / set area`` can never reach 1). Two limits
 of the estimate: the set's boundary lies between a grid point inside and one outside it, so
 the estimate can exceed the truth by about one grid spacing; and the search runs over a grid
-of shapes, so it can fall short of the best one by a little (a refinement follows the best).
+of shapes, so it can fall short of the best one by a little (finer searches follow the best
+shapes).
 
 Two dimensions only (``n = 2``, e.g. the pendulum): the search is over the ellipse's angle and
 aspect ratio, its size then follows in closed form. The area of ``{x : x' M x <= s^2}`` with
