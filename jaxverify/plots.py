@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxverify._atomic import atomic_write
-from jaxverify.certificates.result import Certificate
+from jaxverify.certificates.result import Certificate, Ellipsoid
 from jaxverify.errors import ShapeError
 
 
@@ -329,7 +329,7 @@ def plot_validation(P1, path=None, *, roa_axes=None, roa_mask=None, roa_valid_ma
         big = _ellipse_points(inscribed_P1)
         ax.plot(big[:, 0], big[:, 1], color="#1f5fa8", lw=1.4, ls="--",
                 label=f"largest centred ellipse in the valid set (area "
-                      f"{np.pi / np.sqrt(np.linalg.det(inscribed_P1)):.3g})")
+                      f"{Ellipsoid(inscribed_P1).volume:.3g})")
     if W1 is not None and p_bar is not None:
         bar = np.broadcast_to(np.asarray(p_bar, np.float64), (W1.shape[0],))
         _region_lines(ax, W1, bar, xlim, ylim, color="0.4", lw=0.6, ls="--", alpha=0.6,

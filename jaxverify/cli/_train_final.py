@@ -114,8 +114,8 @@ def _kept_certificate(path: Path, net):
     return cert if check_certificate(cert, net, doc=doc).ok else None
 
 
-def _kept_validation(out: Path, cert) -> str | None:
-    """The outcome line of a finished validation in ``out`` (with its figure), else None."""
+def _kept_validation(out: Path, cert) -> dict | None:
+    """The document of a finished validation in ``out`` (with its figure), else None."""
     if not cert.verified or not (out / "ellipses.png").is_file():
         return None
     try:
@@ -124,7 +124,7 @@ def _kept_validation(out: Path, cert) -> str | None:
         return None
     if not isinstance(doc, dict) or doc.get("interrupted") is not False:
         return None
-    return _outcome(bool(doc.get("survived")), doc.get("failures") or [])
+    return doc
 
 
 def _kept_points(out: Path, net) -> list[tuple]:
@@ -287,10 +287,12 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     key = jax.random.key(cfg["seed"])
     sent, sent0 = None, None
     # a validation is kept with the certificate it validated, never for one computed anew
-    outcome = _kept_validation(out, cert) if cert_kept else None
-    if outcome is not None:
+    kept = _kept_validation(out, cert) if cert_kept else None
+    outcome = None
+    if kept is not None:
+        outcome = _outcome(bool(kept.get("survived")), kept.get("failures") or [])
         print(f"validation (kept from the interrupted run): {outcome}")
-        _print_roa(json.loads((out / "validation.json").read_text()).get("empirical_roa"))
+        _print_roa(kept.get("empirical_roa"))
     elif cert.verified:
         (out / "ellipses.png").unlink(missing_ok=True)
         try:

@@ -47,8 +47,8 @@ from jaxverify._progress import progress_line
 from jaxverify.certificates.result import Ellipsoid
 from jaxverify.errors import SettingError, ShapeError
 from jaxverify.executor import LocalExecutor
-from jaxverify.validation.inscribed import InscribedEllipse, largest_centred_ellipse
 from jaxverify.simulate import CONVERGE_TOL
+from jaxverify.validation.inscribed import InscribedEllipse, largest_centred_ellipse
 from jaxverify.validation.monte_carlo import (
     DIVERGE_BOUND,
     MC_CHUNK_DEFAULT,

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.ndimage
 
 from jaxverify.errors import ShapeError
 
@@ -73,21 +74,23 @@ def _shapes(theta, log_aspect):
     return m00, m01, m11
 
 
-def _sizes(theta, log_aspect, pts, faces, per_point=False):
-    """The largest ``s^2`` per shape over the blocking points ``pts`` ``(p, 2)`` and the box
-    faces ``faces`` (``(2, 2)``: ``|c|`` per axis and side), and whether the box bounds it;
-    ``per_point``: ``x' M x`` of every point instead."""
+def _q(theta, log_aspect, pts):
+    """``x' M x`` of every point ``pts`` ``(p, 2)`` for each shape: ``(..., p)``."""
     m00, m01, m11 = (a[..., None] for a in _shapes(theta, log_aspect))
-    q = m00 * pts[:, 0] ** 2 + 2 * m01 * pts[:, 0] * pts[:, 1] + m11 * pts[:, 1] ** 2
-    if per_point:
-        return q
-    if len(pts):
-        s2_pts = q.min(axis=-1)
-    else:
-        s2_pts = np.full(np.shape(theta), np.inf)
-    # (M^-1)_00 = m11 and (M^-1)_11 = m00 since det M = 1
-    s2_box = np.minimum(faces[0].min() ** 2 / m11[..., 0], faces[1].min() ** 2 / m00[..., 0])
-    return np.minimum(s2_pts, s2_box), s2_box < s2_pts
+    return m00 * pts[:, 0] ** 2 + 2 * m01 * pts[:, 0] * pts[:, 1] + m11 * pts[:, 1] ** 2
+
+
+def _box_sizes(theta, log_aspect, faces):
+    """The largest ``s^2`` per shape that the box faces ``faces`` (``(2, 2)``: ``|c|`` per
+    axis and side) allow; ``(M^-1)_00 = m11`` and ``(M^-1)_11 = m00`` since ``det M = 1``."""
+    m00, _, m11 = _shapes(theta, log_aspect)
+    return np.minimum(faces[0].min() ** 2 / m11, faces[1].min() ** 2 / m00)
+
+
+def _sizes(theta, log_aspect, pts, faces):
+    """The largest ``s^2`` per shape over the blocking points ``pts`` and the box."""
+    s2 = _box_sizes(theta, log_aspect, faces)
+    return np.minimum(s2, _q(theta, log_aspect, pts).min(axis=-1)) if len(pts) else s2
 
 
 def _refine(best, d_theta, d_r, blockers, faces):
@@ -97,7 +100,7 @@ def _refine(best, d_theta, d_r, blockers, faces):
         d_theta, d_r = d_theta / 10, d_r / 10
         T, R = np.meshgrid(best[1] + d_theta * np.arange(-10, 11),
                            best[2] + d_r * np.arange(-10, 11), indexing="ij")
-        s2, _ = _sizes(T.ravel(), R.ravel(), blockers, faces)
+        s2 = _sizes(T.ravel(), R.ravel(), blockers, faces)
         k = int(np.argmax(s2))
         if s2[k] > best[0]:
             best = (float(s2[k]), float(T.ravel()[k]), float(R.ravel()[k]))
@@ -109,7 +112,7 @@ def _search(blockers, faces):
     the grid of shapes and the finer searches around its best ones."""
     theta = np.linspace(0.0, np.pi, ANGLES, endpoint=False)
     log_aspect = np.linspace(-LOG_ASPECT_MAX, LOG_ASPECT_MAX, LOG_ASPECTS)
-    coarse = np.stack([_sizes(np.full_like(log_aspect, th), log_aspect, blockers, faces)[0]
+    coarse = np.stack([_sizes(np.full_like(log_aspect, th), log_aspect, blockers, faces)
                        for th in theta])  # one angle at a time: (aspects, blockers) in memory
     best = (-1.0, 0.0, 0.0)
     for k in np.argsort(coarse, axis=None)[::-1][:REFINE_STARTS]:
@@ -152,33 +155,28 @@ def largest_centred_ellipse(axes, mask, limit_faces=None) -> InscribedEllipse | 
     limit = np.zeros((2, 2), bool) if limit_faces is None else np.asarray(limit_faces, bool)
     faces = np.abs(np.array([[a0[0], a0[-1]], [a1[0], a1[-1]]]))
     # blockers: first the points outside the set next to one inside
-    out = ~mask
-    near = np.zeros_like(mask)
-    padded = np.pad(mask, 1)
-    for di in (-1, 0, 1):
-        for dj in (-1, 0, 1):
-            near |= padded[1 + di:1 + di + mask.shape[0], 1 + dj:1 + dj + mask.shape[1]]
     grid = np.stack(np.meshgrid(a0, a1, indexing="ij"), -1)
-    blockers, outside = grid[out & near], grid[out]
+    near = scipy.ndimage.binary_dilation(mask, structure=np.ones((3, 3), bool))
+    blockers, outside = grid[~mask & near], grid[~mask]
 
     # the points beyond the boundary can block a thin ellipse too: any that lies inside the
     # best shape joins the blockers and the search runs again
     for _ in range(MAX_SEARCHES):
-        best = _search(blockers, faces)
-        q = _sizes(np.array(best[1]), np.array(best[2]), outside, faces, per_point=True)
-        inside = q < best[0]
+        found, th, r = _search(blockers, faces)
+        q = _q(np.array(th), np.array(r), outside)
+        inside = q < found
         if not inside.any():
             break
         blockers = np.concatenate([blockers, outside[inside]])
-    _, th, r = best
-    s2, by_box = _sizes(np.array(th), np.array(r), outside, faces)
-    s2 = float(s2)
+    s2_box = float(_box_sizes(th, r, faces))
+    s2_pts = float(q.min()) if len(q) else np.inf
+    s2 = min(s2_box, s2_pts)
     if s2 <= 0:
         return InscribedEllipse(area=0.0, P1=None, box_limited=False)
     m00, m01, m11 = _shapes(th, r)
     P1 = np.array([[m00, m01], [m01, m11]]) / s2
     box_limited = False
-    if bool(by_box):  # which face binds: the one with the least c^2 / (M^-1)_ii
+    if s2_box < s2_pts:  # the box binds: the face with the least c^2 / (M^-1)_ii
         per_face = faces ** 2 / np.array([[m11], [m00]])
         box_limited = not bool(limit[np.unravel_index(int(np.argmin(per_face)), (2, 2))])
     return InscribedEllipse(area=float(np.pi * s2), P1=P1, box_limited=box_limited)
