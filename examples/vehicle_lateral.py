@@ -188,11 +188,13 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     data, mpc = expert_data(loop, s)
     times["expert_s"] = time.perf_counter() - t
+    failed = {k: v for k, v in data.settings.get("status_counts", {}).items() if k != "optimal"}
     summary["expert"] = {"kind": "mpc", "states": s["states"], "with_action": data.size,
-                         "infeasible": int(len(data.infeasible)),
+                         "without_action": data.infeasible_count, "statuses": failed,
                          "lqr_gain": training.build_mpc(loop, mpc).K.tolist()}
+    why = "".join(f", {v} {k}" for k, v in sorted(failed.items()))
     _log(f"expert (MPC, N = {s['horizon']}): {data.size} states with an action, "
-         f"{len(data.infeasible)} infeasible ({times['expert_s']:.1f} s)")
+         f"{data.infeasible_count} without one{why} ({times['expert_s']:.1f} s)")
 
     t = time.perf_counter()
     imit = training.imitate(data, training.ImitationSettings(

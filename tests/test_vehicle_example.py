@@ -83,7 +83,10 @@ def test_quick_example_ends_in_a_validated_certificate_or_a_reason(quick_run):
     out, proc = quick_run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["quick"] is True and summary["source"].startswith("R. Rajamani")
-    assert summary["expert"]["with_action"] > 0
+    expert = summary["expert"]
+    assert expert["with_action"] > 0
+    assert expert["with_action"] + expert["without_action"] == expert["states"]
+    assert sum(expert["statuses"].values()) == expert["without_action"]
     if summary["event_triggered"] is None:  # the measured statement of why none exists
         assert proc.returncode == 1, proc.stdout + proc.stderr
         why = summary["no_certificate"]["at_lowest"]
