@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import time
+
+import numpy as np
 
 from jaxverify.cli._common import (
     CONFIG_HELP,
@@ -50,6 +53,8 @@ ROA_MAX_ROUNDS = 10
 ROA_MAX_SCALE = 16.0
 """Defaults of :func:`jaxverify.validation.empirical_roa.empirical_roa` (the same names there),
 repeated here so that ``--help`` loads no JAX (tests/cli check that they agree)."""
+KERNEL_MIN_POINTS = 11
+"""The fewest grid points per axis ``--kernel`` takes (the most: ``MAX_GRID``)."""
 _MIB = 2 ** 20
 
 
@@ -89,6 +94,12 @@ def add_parser(sub) -> None:
                         "bounding box, every face of the grid whose boundary points converge "
                         "moves out (the axis' extent doubles), up to --roa-max-box "
                         "(default %(default)s; 0: the fixed 1.5x box)")
+    p.add_argument("--kernel", type=int, default=0, metavar="N",
+                   help="two-state plants: also estimate the plant's viability kernel on an N x N "
+                        "grid fitted to it, the states from which some input within the "
+                        "network's u_max keeps the IQC's range for ever. No certificate of any "
+                        "controller covers more; a certified state outside it fails the "
+                        "validation (0: off, the default; 201 takes about 10 s on the pendulum)")
     p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
     p.add_argument("--diagnose", action="store_true",
                    help="event-triggered (Theorem 1) certificates: trace the proof along up to 8 "
@@ -238,9 +249,12 @@ def _run(args) -> int:
 
     for flag, value, lo in (("--samples", args.samples, 1), ("--steps", args.steps, 1),
                             ("--chunk-size", args.chunk_size, 1), ("--grid", args.grid, 0),
-                            ("--roa-rounds", args.roa_rounds, 0)):
+                            ("--roa-rounds", args.roa_rounds, 0), ("--kernel", args.kernel, 0)):
         if value < lo:
             raise CLIError(flag, f"expected an integer >= {lo}, got {value}")
+    if args.kernel and not KERNEL_MIN_POINTS <= args.kernel <= MAX_GRID:
+        raise CLIError("--kernel", f"expected 0 (off) or {KERNEL_MIN_POINTS} to {MAX_GRID} points "
+                                   f"per axis, got {args.kernel}")
     if not 0.0 <= args.boundary_fraction <= 1.0:
         raise CLIError("--boundary-fraction", f"expected a value in [0, 1], got {args.boundary_fraction}")
     if not (math.isfinite(args.max_trajectory_steps) and args.max_trajectory_steps > 0):
@@ -264,6 +278,8 @@ def _run(args) -> int:
         if isinstance(max_box, list) and len(max_box) != loop.n:
             raise CLIError("--roa-max-box", f"expected {loop.n} LO:HI pairs (one per state "
                                             f"axis), got {len(max_box)}: {args.roa_max_box!r}")
+        if args.kernel:
+            _check_kernel_inputs(loop, net)
         print(_check_size(args, V, loop.n, loop, net), flush=True)
         try:
             report = validate_certificate(
@@ -275,6 +291,15 @@ def _run(args) -> int:
         except ValidationInterrupted as exc:
             return _keep_interrupted(args, exc.report, check)
     out = {**report.to_json_dict(), "certificate_check": check_record(check)}
+    failures = list(report.failures)
+    if args.kernel:
+        out["viability_kernel"] = _kernel(args.kernel, cert, loop, net)
+        if out["viability_kernel"]["certified_states_outside"]:
+            failures.append(
+                f"the certified ellipse holds {out['viability_kernel']['certified_states_outside']}"
+                f" grid states outside the viability kernel: from those no input within "
+                f"u_max keeps the IQC's range, so no sound certificate can claim them "
+                f"(re-check the certificate, or refine --kernel)")
     print(f"certificate: {cert.scheme}, profile {cert.profile}, status {cert.status.value}, "
           f"sound {cert.sound}, " + ("NOT re-checked (--trust-certificate)" if check is None
                                      else f"re-checked in {check.seconds:.1f} s"))
@@ -291,7 +316,9 @@ def _run(args) -> int:
         counts = ", ".join(f"{k} {v}" for k, v in out["diagnosis_summary"].items())
         print(f"proof diagnosis of {len(out['diagnosis'])} examples: "
               f"{out['diagnosis_note'] or counts or 'no examples'}")
-    print("survived" if report.survived else "FAILED: " + "; ".join(report.failures))
+    if args.kernel:
+        print(kernel_line(out["viability_kernel"]))
+    print("FAILED: " + "; ".join(failures) if failures else "survived")
     if args.json:
         print(f"wrote {write_json_atomic(args.json, out)}")
     if args.plot:
@@ -299,7 +326,58 @@ def _run(args) -> int:
 
         fig = plot_validation(**figure_data(report, cert, net, loop))
         print(f"wrote {save_figure(fig, args.plot)}")
-    return 0 if report.survived else EXIT_NEGATIVE
+    return EXIT_NEGATIVE if failures else 0
+
+
+def _check_kernel_inputs(loop, net) -> None:
+    """``--kernel`` needs a two-state plant with an IQC range and a network with an input
+    bound: one line each, before any simulation."""
+    if loop.n != 2:
+        raise CLIError("--kernel", f"expected a two-state plant (the kernel is estimated on a "
+                                   f"grid), got {loop.n} states; leave --kernel out")
+    if loop.plant.nu_bound is None:
+        raise CLIError("--kernel", "expected a plant with an IQC range |nu| <= nu_bound (the "
+                                   "premise the kernel keeps), got none")
+    if net.u_max is None:
+        raise CLIError("--kernel", "expected a network with an input bound u_max (the inputs "
+                                   "the kernel allows), got an unsaturated one")
+
+
+def _kernel(points: int, cert, loop, net) -> dict:
+    """The viability kernel fitted around the certified ellipse, and how the certificate
+    compares with it."""
+    from jaxverify.validation import fit_viability_kernel
+
+    t0 = time.perf_counter()
+    P1 = np.asarray(cert.variables["P"], np.float64)[:loop.n, :loop.n]  # as validated
+    half = 2 * np.sqrt(np.diag(np.linalg.inv(P1)))  # twice the ellipse's bounding box
+    k = fit_viability_kernel(loop.plant, float(net.u_max), np.stack([-half, half], 1),
+                             points=points, progress=ProgressLine)
+    area = float(np.pi / np.sqrt(np.linalg.det(P1)))  # the ellipse x' P1 x <= 1
+    e = k.ellipse.area
+    return {**k.to_json_dict(), "u_max": float(net.u_max), "nu_bound": loop.plant.nu_bound,
+            "certified_to_kernel": area / k.area if k.area > 0 else None,
+            "certified_to_kernel_ellipse": area / e if e > 0 else None,
+            "certified_states_outside": k.outside(P1),
+            "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def kernel_line(k: dict) -> str:
+    """The summary line of ``--kernel`` (its JSON dict)."""
+    def num(x):
+        return "n/a" if x is None else f"{x:.4g}"
+
+    box = " x ".join(f"[{lo:.3g}, {hi:.3g}]" for lo, hi in k["box"])
+    grid = " x ".join(str(g) for g in k["grid"])
+    notes = [w for w, on in (("box_limited", k["box_limited"]),
+                             ("not settled: raise the iterations", not k["settled"])) if on]
+    return (f"viability kernel (some input |u| <= {k['u_max']:g} keeps |nu| <= "
+            f"{k['nu_bound']:g}): area {num(k['area'])}, largest centred ellipse in it "
+            f"{num(k['ellipse']['area'])}; certified/kernel {num(k['certified_to_kernel'])}, "
+            f"certified/its ellipse {num(k['certified_to_kernel_ellipse'])}; "
+            f"{k['certified_states_outside']} certified grid states outside it; {grid} grid over "
+            f"{box}, {k['iterations']} iterations, {k['seconds']:.1f} s"
+            + "".join(f", {w}" for w in notes))
 
 
 def _keep_interrupted(args, report, check) -> int:

@@ -21,25 +21,26 @@ def _lqr(A, B, iters=20000):
     return K
 
 
-def _stable_certificate(tmp_path, flipped=False):
-    """A certificate file for the LQR-controlled pendulum: its Lyapunov ellipse, |x1| <= 0.1
-    (``flipped``: the same file for the destabilising network u = +K x)."""
+def _stable_certificate(tmp_path, flipped=False, u_max=None, x1_reach=0.1, name="cert.json"):
+    """A certificate file for the LQR-controlled pendulum: its Lyapunov ellipse, |x1| <=
+    ``x1_reach`` (``flipped``: the same file for the destabilising network u = +K x;
+    ``u_max``: the network saturated there)."""
     loop = pendulum()
     A, B = np.asarray(loop.plant.A_Gamma), np.asarray(loop.plant.B_Gamma)
     K = _lqr(A, B)
     P_lyap = sla.solve_discrete_lyapunov((A - B @ K).T, np.eye(2))
-    P1 = P_lyap * np.linalg.inv(P_lyap)[0, 0] / 0.1**2  # ellipse with |x1| <= 0.1
+    P1 = P_lyap * np.linalg.inv(P_lyap)[0, 0] / x1_reach**2  # ellipse with |x1| <= x1_reach
     P = np.zeros((3, 3))
     P[:2, :2], P[2, 2] = P1, 1e-6
     weights = tmp_path / "net"
     save_weights(network_from_weights([K if flipped else -K]), weights)
     settings = {"n": 2, "eps1": 0.003, "eps2": 0.002, "mu": 0.05, "g": 500.0, "vartheta_min": 1,
                 "vartheta_max": 2, "delta_rho": 50.0, "saturation": "none", "phi": 0.73,
-                "weights": str(weights), "u_max": None,
+                "weights": str(weights), "u_max": u_max,
                 "iqc": [{"name": "off_by_one", "filter": "slope"}]}
     cert = Certificate(scheme="etc", profile="sound", status="verified",
                        variables={"P": P, "Xi1": np.eye(2), "Xi2": np.eye(2)}, settings=settings)
-    cert_path = tmp_path / "cert.json"
+    cert_path = tmp_path / name
     cert_path.write_text(json.dumps(cert.to_json_dict()))
     return cert_path
 
@@ -307,3 +308,53 @@ def test_validate_cli_roa_defaults_match_the_library():
 
     assert cli_validate.ROA_MAX_ROUNDS == lib.ROA_MAX_ROUNDS
     assert cli_validate.ROA_MAX_SCALE == lib.ROA_MAX_SCALE
+
+
+def test_validate_cli_kernel_holds_a_small_ellipse_and_refuses_a_too_large_one(tmp_path, capsys,
+                                                                              x64):
+    """``--kernel``: the certificate against the plant's viability kernel; an ellipse that
+    reaches past it (only a made-up file can) fails the validation."""
+    run = ["--trust-certificate", "--samples", "50", "--steps", "300", "--grid", "0",
+           "--kernel", "41"]
+    small = _stable_certificate(tmp_path, u_max=0.7, x1_reach=0.02)  # |K x| <= 0.7 in it
+    code = main(["validate", "--certificate", str(small), *run, "--json",
+                 str(tmp_path / "small.json")])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    k = json.loads((tmp_path / "small.json").read_text())["viability_kernel"]
+    assert k["certified_states_outside"] == 0 and k["settled"] and not k["box_limited"]
+    assert k["u_max"] == 0.7 and k["nu_bound"] == 0.73 and k["grid"] == [41, 41]
+    assert k["box"][0] == [-0.73, 0.73]  # the premise's faces, |x1| <= phi
+    assert 0 < k["certified_to_kernel"] < k["certified_to_kernel_ellipse"] < 1
+    assert 0 < k["ellipse"]["area"] < k["area"]
+    line = next(x for x in out.splitlines() if x.startswith("viability kernel"))
+    assert "some input |u| <= 0.7 keeps |nu| <= 0.73" in line, line
+    assert "0 certified grid states outside it" in line, line
+    assert out.splitlines()[-2] == "survived", out
+
+    # |x1| <= 0.73 with the LQR's ellipse shape: it reaches speeds no input can stop in time
+    large = _stable_certificate(tmp_path, u_max=0.7, x1_reach=0.73, name="large.json")
+    code = main(["validate", "--certificate", str(large), *run, "--json",
+                 str(tmp_path / "large.json")])
+    out = capsys.readouterr().out
+    k = json.loads((tmp_path / "large.json").read_text())["viability_kernel"]
+    assert code == 1 and k["certified_states_outside"] > 0, out
+    assert k["certified_to_kernel_ellipse"] > 1
+    verdict = out.splitlines()[-2]
+    assert verdict.startswith("FAILED") and "outside the viability kernel" in verdict, out
+
+
+@pytest.mark.parametrize("u_max, kernel, expected", [
+    (None, "41", "an unsaturated one"),
+    (0.7, "5", "11 to 2001 points"),
+    (0.7, "-1", "integer >= 0"),
+])
+def test_validate_cli_kernel_bad_input(tmp_path, capsys, x64, u_max, kernel, expected):
+    code = main(["validate", "--certificate", str(_stable_certificate(tmp_path, u_max=u_max)),
+                 "--trust-certificate", "--samples", "10", "--steps", "10", "--grid", "0",
+                 "--kernel", kernel])
+    captured = capsys.readouterr()
+    assert code == EXIT_USAGE, captured
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and "error: --kernel:" in lines[0] and expected in lines[0], lines
+    assert "monte_carlo" not in captured.err
