@@ -291,24 +291,21 @@ def resolve(args) -> dict:
     return out
 
 
+CHOICES = {"expert": ("mpc", "lqr"), "region_radii": ("shared", "per-neuron"),
+           "bounds": ("crown", "ibp"), "saturation": ("model", "generalized"),
+           "mse_constraint": ("dual", "projection"), "term": ("logdet", "trace")}
+"""The values each of these settings takes: the library's (``REGION_RADII``, ``BOUNDS_METHODS``,
+``SATURATIONS``, ``MSE_CONSTRAINTS``, ``TERMS``), repeated so that ``--help`` and the checks
+load no JAX (tests/training check that they agree)."""
+
+
 def _check(cfg: dict) -> None:
     from jaxverify.activations import ACTIVATIONS
 
-    if cfg["expert"] not in ("mpc", "lqr"):
-        raise CLIError("--expert", f"expected mpc or lqr, got {cfg['expert']!r}")
-    if cfg["region_radii"] not in ("shared", "per-neuron"):
-        raise CLIError("--region-radii", f"expected shared or per-neuron, got "
-                                         f"{cfg['region_radii']!r}")
-    if cfg["bounds"] not in ("crown", "ibp"):
-        raise CLIError("--bounds", f"expected crown or ibp, got {cfg['bounds']!r}")
-    if cfg["saturation"] not in ("model", "generalized"):
-        raise CLIError("--saturation", f"expected model or generalized, got "
-                                       f"{cfg['saturation']!r}")
-    if cfg["mse_constraint"] not in ("dual", "projection"):
-        raise CLIError("--mse-constraint", f"expected dual or projection, got "
-                                           f"{cfg['mse_constraint']!r}")
-    if cfg["term"] not in ("logdet", "trace"):
-        raise CLIError("--term", f"expected logdet or trace, got {cfg['term']!r}")
+    for key, choices in CHOICES.items():
+        if cfg[key] not in choices:
+            raise CLIError("--" + key.replace("_", "-"), f"expected {' or '.join(choices)}, got "
+                                                         f"{cfg[key]!r}")
     if cfg["activation"] not in ACTIVATIONS:
         raise CLIError("--activation", f"expected one of {', '.join(sorted(ACTIVATIONS))}, got "
                                        f"{cfg['activation']!r}")

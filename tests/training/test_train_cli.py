@@ -349,3 +349,17 @@ def test_the_expert_line_counts_the_states_without_an_action_by_status(tmp_path,
     assert without > 0 and f"{without} without one, " in line
     for status, count in counts.items():
         assert (f", {count} {status}" in line) == (status != "optimal"), line
+
+
+def test_the_clis_choices_are_the_librarys():
+    """``train``'s checks name the values the library takes (the CLI keeps its own copy so
+    that ``--help`` loads no JAX): a value added to one and not the other fails here."""
+    from jaxverify.bounds import BOUNDS_METHODS
+
+    assert set(train_cli.CHOICES) == {"expert", "region_radii", "bounds", "saturation",
+                                      "mse_constraint", "term"}
+    assert set(train_cli.CHOICES["region_radii"]) == set(certified_module.REGION_RADII)
+    assert set(train_cli.CHOICES["bounds"]) == set(BOUNDS_METHODS)
+    assert set(train_cli.CHOICES["saturation"]) == set(certified_module.SATURATIONS)
+    assert set(train_cli.CHOICES["mse_constraint"]) == set(certified_module.MSE_CONSTRAINTS)
+    assert set(train_cli.CHOICES["term"]) == set(certified_module.TERMS)
