@@ -173,10 +173,10 @@ def main(argv=None) -> int:
     summary: dict = {"system": str(SYSTEM), "source": None, "quick": args.quick,
                      "settings": {**s, "u_max": U_MAX, "Q": Q, "R": R, "box": BOX, **TRIGGER}}
 
-    system = jv.load_system(str(SYSTEM))
-    summary["source"] = system.source
-    with jax.enable_x64(True):  # float64 filter bounds: the sector IQC holds exactly
+    with jax.enable_x64(True):  # float64 plant and filter: the certificate is the file's
+        system = jv.load_system(str(SYSTEM))
         loop = system.loop(profile="sound")
+    summary["source"] = system.source
     phi = loop.plant.nu_bound
     summary["phi"] = phi
     summary["nonlinearity"] = {"name": loop.plant.theta.name,

@@ -39,6 +39,7 @@ import math
 import tomllib
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxverify._pytree import as_array
@@ -64,7 +65,9 @@ _KEYS = {"": {"name", "description", "source", "Ts", "plant", "nonlinearity", "r
 class SystemFile:
     """A parsed system file: its plant (discrete time), IQCs and sampling period.
 
-    ``loop(profile, with_sector)`` builds the augmented loop, recording the file's text.
+    ``loop(profile, with_sector)`` builds the augmented loop, recording the file's text, at the
+    precision of the call: a file loaded outside ``jax.enable_x64`` holds float32 matrices,
+    and its loop built inside gets the file's float64 values, parsed again from the text.
     """
 
     name: str
@@ -81,6 +84,8 @@ class SystemFile:
         return hashlib.sha256(self.text.encode()).hexdigest()
 
     def loop(self, profile: str = "sound", with_sector: bool = False) -> Loop:
+        if np.asarray(self.plant.A_Gamma).dtype != jax.dtypes.canonicalize_dtype(np.float64):
+            return parse_system(self.text, f"system file {self.name}").loop(profile, with_sector)
         names = self.iqcs + (("sector",) if with_sector and "sector" not in self.iqcs else ())
         filters = ((iqc_for(self.plant, names, profile),) if names else ()) + self.filters
         if not filters:

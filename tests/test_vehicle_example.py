@@ -102,6 +102,9 @@ def test_quick_example_ends_in_a_validated_certificate_or_a_reason(quick_run):
     assert v["runs"] == summary["settings"]["samples"] * 2  # vartheta 1 and 2
     cert = jv.Certificate.from_json_dict(json.loads((out / "certificate.json").read_text()))
     assert cert.ellipsoid.volume == pytest.approx(e["area"], rel=1e-12)
+    # the file passes the re-check that validate and check run (it rebuilds the float64
+    # plant from the system file: a plant loaded outside enable_x64 failed it)
+    assert main(["check", str(out / "certificate.json")]) == 0
     assert cert.settings["system"]["sha256"] and cert.settings["vartheta_max"] == 2
     for name in ("roa.png", "validation.png", "simulation.png", "network.npz"):
         assert (out / name).stat().st_size > 0, name

@@ -30,7 +30,7 @@ from jaxverify.bounds import (
     network_sectors_jit,
 )
 from jaxverify.certificates.structure import PROFILES, LoopStructure
-from jaxverify.certificates.validity import iqc_check
+from jaxverify.certificates.validity import iqc_check, precision_check
 from jaxverify.errors import SettingError, ShapeError, UnsoundSettingError
 from jaxverify.network import network_sha256
 from jaxverify.sdp.compile import LMI
@@ -369,14 +369,16 @@ def setup(loop: Any, net: Any, structure: type[LoopStructure], *, delta_rho: flo
           delta_sigma: float | None, profile: str, saturation: str = "model",
           sectors: tuple[Any, Any] | None = None, bounds: str | None = None) -> Setup:
     """:func:`check_sizes`, :func:`network_model`, the scheme's ``structure`` (a
-    :class:`~jaxverify.certificates.structure.LoopStructure` class) and :func:`iqc_check`."""
+    :class:`~jaxverify.certificates.structure.LoopStructure` class), :func:`precision_check`
+    and :func:`iqc_check`."""
     check_sizes(loop, net)
     model = network_model(net, delta_rho=delta_rho, delta_sigma=delta_sigma, profile=profile,
                           saturation=saturation, sectors=sectors, bounds=bounds)
     iqc_info, iqc_reasons = iqc_check(loop)
     weights = tuple(as_array(w) for w in model.weights)
     return Setup(model, structure.from_loop(loop, weights), weights, as_array(model.rho),
-                 as_array(model.sigma), iqc_info, model.reasons + iqc_reasons)
+                 as_array(model.sigma), iqc_info,
+                 model.reasons + precision_check(loop) + iqc_reasons)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

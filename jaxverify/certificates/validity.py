@@ -187,6 +187,23 @@ def range_names(v: int) -> list[str]:
     return ["range"] if v == 1 else [f"range_{i + 1}" for i in range(v)]
 
 
+def precision_check(loop: Any) -> tuple[str, ...]:
+    """A reason when the plant's matrices are float32: a plant built outside
+    ``jax.enable_x64`` (``jaxverify.load_system`` or ``Plant`` there) holds rounded values, and
+    a certificate computed for them is not one for the system it records, whose re-check
+    rebuilds the float64 plant (DESIGN: float64 for everything that feeds a certificate)."""
+    plant = loop.plant
+    names = ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma")
+    rounded = [k for k in names if is_concrete(getattr(plant, k))
+               and np.asarray(getattr(plant, k)).dtype == np.float32]
+    if not rounded:
+        return ()
+    return (f"the plant's {', '.join(rounded)} are float32, rounded from the system's values "
+            f"(the plant, or the system file, was built outside jax.enable_x64): the "
+            f"certificate would hold for the rounded plant only; build it inside "
+            f"jax.enable_x64(True)",)
+
+
 def iqc_check(loop: Any) -> tuple[dict, tuple[str, ...]]:
     """The IQC blocks' parameters and whether they are valid for the plant's nonlinearity.
 
