@@ -168,13 +168,33 @@ def _outcome(survived: bool, failures) -> str:
     return "survived" if survived else "FAILED: " + "; ".join(failures)
 
 
-def _summary_row(name: str, cert, mse: float, sent: dict | None, validation: str | None) -> dict:
-    return {"network": name, "status": cert.status.value, "sound": cert.sound,
-            "area": None if cert.ellipsoid is None else cert.ellipsoid.area,
+def _summary_row(name: str, cert, mse: float, sent: dict | None, validation: str | None,
+                 kernel: dict | None) -> dict:
+    area = None if cert.ellipsoid is None else cert.ellipsoid.area
+    return {"network": name, "status": cert.status.value, "sound": cert.sound, "area": area,
+            "area_to_kernel": None if area is None or not kernel or not kernel["area"]
+            else area / kernel["area"],
             "trace_P1": None if cert.ellipsoid is None else float(np.trace(cert.P1)),
             "mse": mse, "transmissions_per_2000": None if sent is None else sent["mean"],
             "fraction_of_checks": None if sent is None else sent["fraction_of_checks"],
             "validation": validation}
+
+
+def _viability_kernel(points: int, cert, loop, net) -> dict | None:
+    """The plant's viability kernel around the final certificate (``--kernel``, as ``validate
+    --kernel`` computes it), printed; None where it is off, there is no certificate, or the
+    plant is not one it applies to (two states, an IQC range, a saturated network)."""
+    if not points or not cert.verified:
+        return None
+    if loop.n != 2 or loop.plant.nu_bound is None or net.u_max is None:
+        print(f"viability kernel: not estimated (it needs two states, an IQC range and an input "
+              f"bound; the loop has {loop.n} states); --kernel 0 leaves it out")
+        return None
+    from jaxverify.cli.validate import kernel_line, kernel_report
+
+    kernel = kernel_report(points, cert, loop, net)
+    print(kernel_line(kernel))
+    return kernel
 
 
 class _NoStop:
@@ -323,6 +343,13 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     if cert0.verified:
         sent0 = transmissions(cert0, imitation, key=key)
     stop.check()
+    kernel = _viability_kernel(cfg["kernel"], cert, trained.loop(), net)
+    if kernel is not None and kernel["certified_states_outside"]:  # as validate --kernel
+        why = (f"the certified ellipse holds {kernel['certified_states_outside']} grid states "
+               f"outside the viability kernel")
+        outcome = "FAILED: " + why if outcome == "survived" else f"{outcome}; {why}"
+        print(f"validation: {outcome}")
+    stop.check()
     rows_of = {}  # id(point) -> its row: the front's rows are the points' rows
 
     def write_pareto(front, complete: bool) -> None:
@@ -351,8 +378,8 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     save_figure(plot_pareto(points, front), out / "pareto.png")
     if records:
         save_figure(plot_training(records), out / "training.png")
-    rows = [_summary_row("imitation only", cert0, mse(imitation), sent0, None),
-            _summary_row("certified training", cert, mse(net), sent, outcome)]
+    rows = [_summary_row("imitation only", cert0, mse(imitation), sent0, None, kernel),
+            _summary_row("certified training", cert, mse(net), sent, outcome, kernel)]
     if cert0.verified:  # how much the training changed the controller where it was certified
         from jaxverify.network import forward
         from jaxverify.validation.sampling import chol_factor, unit_ball
@@ -363,7 +390,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
                 forward(imitation, jnp.asarray(x)))
         rows[1]["rms_u_change_on_imitation_ellipse"] = float(np.sqrt(np.mean(du ** 2)))
     solves = max((r.get("solves", 0) for r in records), default=0)
-    summary = {"rows": rows, "training_sdp_solves": solves,
+    summary = {"rows": rows, "viability_kernel": kernel, "training_sdp_solves": solves,
                "training_seconds": sum(r.get("step_s", 0.0) for r in records),
                "final_stage_seconds": time.perf_counter() - t0,
                "trained": {"eps1": trained.eps1, "eps2": trained.eps2,

@@ -48,6 +48,7 @@ from jaxverify.cli._common import (
 )
 from jaxverify.cli._executor import add_executor_args, executor_from_args
 from jaxverify.cli._output import interrupted, save_weights_atomic, write_json_atomic
+from jaxverify.cli.validate import KERNEL_MIN_POINTS, MAX_GRID
 
 STAGES = ("expert", "imitate", "certified", "final")
 MAX_SEED = 2**32 - 1
@@ -153,6 +154,8 @@ SETTINGS = (
     ("grid", int, 101, 31, "final: empirical RoA grid per axis (0: none)"),
     ("falsify_starts", int, 256, 32, "final: the falsifier's gradient starts"),
     ("falsify_iterations", int, 200, 20, "final: the falsifier's iterations"),
+    ("kernel", int, 201, 101, "final: grid points per axis of the plant's viability kernel, "
+                              "the most any certificate can cover (0: none; two states)"),
     ("pareto_eps_scales", _floats, (1.0, 10.0, 30.0), (1.0, 30.0),
      "final: eps1, eps2 multipliers of the trigger sweep"),
     ("pareto_xi_ratios", _ratios, (0.1, 1.0), (0.1,),
@@ -317,6 +320,9 @@ def _check(cfg: dict) -> None:
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=1, hi=MAX_INTERVAL,
                      integer=True)
     check_number("--seed", cfg["seed"], lo=0, hi=MAX_SEED, integer=True)
+    if cfg["kernel"]:
+        check_number("--kernel", cfg["kernel"], lo=KERNEL_MIN_POINTS, hi=MAX_GRID, integer=True,
+                     note=" (or 0: no kernel)")
     for flag in ("lam", "lam_infeasible", "mse_floor", "settings_learning_rate"):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=0)
     for flag in ("imitation_lr", "learning_rate", "delta_rho", "umax", "g", "first_layer_scale"):
@@ -617,7 +623,7 @@ def _mse_function(cfg: dict, ds):
 
 
 _FINAL_KEYS = ("validate_samples", "validate_steps", "grid", "falsify_starts",
-               "falsify_iterations", "pareto_eps_scales", "pareto_xi_ratios")
+               "falsify_iterations", "kernel", "pareto_eps_scales", "pareto_xi_ratios")
 _TRAINING_KEYS = tuple(n for n in _NAMES if n not in _FINAL_KEYS)
 _BEFORE_THE_SETTING = {"mse_constraint": "dual"}
 """What a checkpoint written before a setting existed did, for ``--resume`` to compare with:

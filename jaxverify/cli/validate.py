@@ -293,7 +293,7 @@ def _run(args) -> int:
     out = {**report.to_json_dict(), "certificate_check": check_record(check)}
     failures = list(report.failures)
     if args.kernel:
-        out["viability_kernel"] = _kernel(args.kernel, cert, loop, net)
+        out["viability_kernel"] = kernel_report(args.kernel, cert, loop, net)
         if out["viability_kernel"]["certified_states_outside"]:
             failures.append(
                 f"the certified ellipse holds {out['viability_kernel']['certified_states_outside']}"
@@ -343,9 +343,9 @@ def _check_kernel_inputs(loop, net) -> None:
                                    "the kernel allows), got an unsaturated one")
 
 
-def _kernel(points: int, cert, loop, net) -> dict:
+def kernel_report(points: int, cert, loop, net) -> dict:
     """The viability kernel fitted around the certified ellipse, and how the certificate
-    compares with it."""
+    compares with it (the JSON of ``--kernel``; train's final stage reports it too)."""
     from jaxverify.validation import fit_viability_kernel
 
     t0 = time.perf_counter()

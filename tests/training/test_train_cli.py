@@ -67,6 +67,13 @@ def test_quick_training_grows_the_certified_area(quick_run, capsys):
     assert trained["rms_u_change_on_imitation_ellipse"] > 1e-3
     assert trained["area"] > 1.02 * imitation["area"]
     assert len(_lines(out / "log.jsonl")) == QUICK_STEPS
+    # the plant's viability kernel bounds both certificates; none of their states lies outside
+    kernel = summary["viability_kernel"]
+    assert kernel["grid"] == [101, 101] and kernel["settled"]
+    assert kernel["certified_states_outside"] == 0
+    for row in (imitation, trained):
+        assert 0 < row["area_to_kernel"] < 1
+        assert row["area_to_kernel"] == pytest.approx(row["area"] / kernel["area"], rel=1e-12)
     for name in ("dataset.npz", "dataset.json", "imitation/W1.csv", "weights/W1.csv",
                  "weights.npz", "certificate.json", "certificate_imitation.json",
                  "validation.json", "pareto.json", "training.png", "ellipses.png", "pareto.png",
@@ -214,6 +221,7 @@ def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_pat
     (["--saturation", "ignore"], None, "--saturation"),
     (["--widths", "8,0"], None, "--widths"),
     (["--eps1", "2"], None, "--eps1"),
+    (["--kernel", "5"], None, "--kernel"),
     (["--stage", "final"], None, "--stage"),
     (["--stage", "certified", "--resume"], None, "--resume"),
     (["--stage", "expert", "--resume"], None, "--resume"),
