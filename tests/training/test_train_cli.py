@@ -371,3 +371,24 @@ def test_the_clis_choices_are_the_librarys():
     assert set(train_cli.CHOICES["saturation"]) == set(certified_module.SATURATIONS)
     assert set(train_cli.CHOICES["mse_constraint"]) == set(certified_module.MSE_CONSTRAINTS)
     assert set(train_cli.CHOICES["term"]) == set(certified_module.TERMS)
+
+
+def test_the_kernel_is_left_out_where_it_does_not_apply(capsys):
+    """--kernel on a plant of other than two states (or without a range or input bound): a
+    line saying why and how to leave it out, no kernel; --kernel 0 or no certificate: none."""
+    from types import SimpleNamespace
+
+    from jaxverify.cli._train_final import _viability_kernel
+
+    cert = SimpleNamespace(verified=True)
+    loop3 = SimpleNamespace(n=3, plant=SimpleNamespace(nu_bound=1.0))
+    net = SimpleNamespace(u_max=0.7)
+    assert _viability_kernel(201, cert, loop3, net) is None
+    out = capsys.readouterr().out
+    assert "not estimated" in out and "3 states" in out and "--kernel 0" in out
+    loop2 = SimpleNamespace(n=2, plant=SimpleNamespace(nu_bound=None))
+    assert _viability_kernel(201, cert, loop2, net) is None
+    assert "not estimated" in capsys.readouterr().out
+    assert _viability_kernel(0, cert, loop3, net) is None
+    assert _viability_kernel(201, SimpleNamespace(verified=False), loop3, net) is None
+    assert capsys.readouterr().out == ""
