@@ -184,14 +184,14 @@ def _viability_kernel(points: int, cert, loop, net) -> dict | None:
     """The plant's viability kernel around the final certificate (``--kernel``, as ``validate
     --kernel`` computes it), printed; None where it is off, there is no certificate, or the
     plant is not one it applies to (two states, an IQC range, a saturated network)."""
+    from jaxverify.cli.validate import kernel_line, kernel_report, kernel_unavailable
+
     if not points or not cert.verified:
         return None
-    if loop.n != 2 or loop.plant.nu_bound is None or net.u_max is None:
-        print(f"viability kernel: not estimated (it needs two states, an IQC range and an input "
-              f"bound; the loop has {loop.n} states); --kernel 0 leaves it out")
+    why = kernel_unavailable(loop, net)
+    if why is not None:
+        print(f"viability kernel: not estimated ({why}); --kernel 0 leaves it out")
         return None
-    from jaxverify.cli.validate import kernel_line, kernel_report
-
     kernel = kernel_report(points, cert, loop, net)
     print(kernel_line(kernel))
     return kernel
@@ -239,6 +239,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     import jax
     import jax.numpy as jnp
 
+    from jaxverify.cli.validate import kernel_failures
     from jaxverify.plots import plot_pareto, plot_training, plot_validation, save_figure
     from jaxverify.training import (
         certify,
@@ -344,9 +345,9 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
         sent0 = transmissions(cert0, imitation, key=key)
     stop.check()
     kernel = _viability_kernel(cfg["kernel"], cert, trained.loop(), net)
-    if kernel is not None and kernel["certified_states_outside"]:  # as validate --kernel
-        why = (f"the certified ellipse holds {kernel['certified_states_outside']} grid states "
-               f"outside the viability kernel")
+    failed = [] if kernel is None else kernel_failures(kernel)  # as validate --kernel
+    if failed:
+        why = "; ".join(failed)
         outcome = "FAILED: " + why if outcome == "survived" else f"{outcome}; {why}"
         print(f"validation: {outcome}")
     stop.check()

@@ -99,7 +99,8 @@ def add_parser(sub) -> None:
                         "grid fitted to it, the states from which some input within the "
                         "network's u_max keeps the IQC's range for ever. No certificate of any "
                         "controller covers more; a certified state outside it fails the "
-                        "validation (0: off, the default; 201 takes about 10 s on the pendulum)")
+                        "validation (0: off, the default; 201 took 3 s on the pendulum at phi 0.73, "
+                        "21-42 s at phi 2)")
     p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
     p.add_argument("--diagnose", action="store_true",
                    help="event-triggered (Theorem 1) certificates: trace the proof along up to 8 "
@@ -278,8 +279,9 @@ def _run(args) -> int:
         if isinstance(max_box, list) and len(max_box) != loop.n:
             raise CLIError("--roa-max-box", f"expected {loop.n} LO:HI pairs (one per state "
                                             f"axis), got {len(max_box)}: {args.roa_max_box!r}")
-        if args.kernel:
-            _check_kernel_inputs(loop, net)
+        why = kernel_unavailable(loop, net) if args.kernel else None
+        if why is not None:
+            raise CLIError("--kernel", f"{why}; leave --kernel out")
         print(_check_size(args, V, loop.n, loop, net), flush=True)
         try:
             report = validate_certificate(
@@ -294,12 +296,7 @@ def _run(args) -> int:
     failures = list(report.failures)
     if args.kernel:
         out["viability_kernel"] = kernel_report(args.kernel, cert, loop, net)
-        if out["viability_kernel"]["certified_states_outside"]:
-            failures.append(
-                f"the certified ellipse holds {out['viability_kernel']['certified_states_outside']}"
-                f" grid states outside the viability kernel: from those no input within "
-                f"u_max keeps the IQC's range, so no sound certificate can claim them "
-                f"(re-check the certificate, or refine --kernel)")
+        failures += kernel_failures(out["viability_kernel"])
     print(f"certificate: {cert.scheme}, profile {cert.profile}, status {cert.status.value}, "
           f"sound {cert.sound}, " + ("NOT re-checked (--trust-certificate)" if check is None
                                      else f"re-checked in {check.seconds:.1f} s"))
@@ -329,23 +326,35 @@ def _run(args) -> int:
     return EXIT_NEGATIVE if failures else 0
 
 
-def _check_kernel_inputs(loop, net) -> None:
-    """``--kernel`` needs a two-state plant with an IQC range and a network with an input
-    bound: one line each, before any simulation."""
+def kernel_unavailable(loop, net) -> str | None:
+    """Why the viability kernel does not apply to this loop and network (it needs a two-state
+    plant with an IQC range and a network with an input bound), or None."""
     if loop.n != 2:
-        raise CLIError("--kernel", f"expected a two-state plant (the kernel is estimated on a "
-                                   f"grid), got {loop.n} states; leave --kernel out")
+        return (f"expected a two-state plant (the kernel is estimated on a grid), got {loop.n} "
+                f"states")
     if loop.plant.nu_bound is None:
-        raise CLIError("--kernel", "expected a plant with an IQC range |nu| <= nu_bound (the "
-                                   "premise the kernel keeps), got none")
+        return ("expected a plant with an IQC range |nu| <= nu_bound (the premise the kernel "
+                "keeps), got none")
     if net.u_max is None:
-        raise CLIError("--kernel", "expected a network with an input bound u_max (the inputs "
-                                   "the kernel allows), got an unsaturated one")
+        return ("expected a network with an input bound u_max (the inputs the kernel allows), "
+                "got an unsaturated one")
+    return None
+
+
+def kernel_failures(k: dict) -> list[str]:
+    """The validation failure of a :func:`kernel_report` whose certified ellipse holds grid
+    states outside the kernel (none otherwise)."""
+    if not k["certified_states_outside"]:
+        return []
+    return [f"the certified ellipse holds {k['certified_states_outside']} grid states outside "
+            f"the viability kernel: from those no input within u_max keeps the IQC's range, so "
+            f"no sound certificate can claim them (re-check the certificate, or refine --kernel)"]
 
 
 def kernel_report(points: int, cert, loop, net) -> dict:
     """The viability kernel fitted around the certified ellipse, and how the certificate
     compares with it (the JSON of ``--kernel``; train's final stage reports it too)."""
+    from jaxverify.certificates.result import Ellipsoid
     from jaxverify.validation import fit_viability_kernel
 
     t0 = time.perf_counter()
@@ -353,7 +362,7 @@ def kernel_report(points: int, cert, loop, net) -> dict:
     half = 2 * np.sqrt(np.diag(np.linalg.inv(P1)))  # twice the ellipse's bounding box
     k = fit_viability_kernel(loop.plant, float(net.u_max), np.stack([-half, half], 1),
                              points=points, progress=ProgressLine)
-    area = float(np.pi / np.sqrt(np.linalg.det(P1)))  # the ellipse x' P1 x <= 1
+    area = Ellipsoid(P1).volume  # the ellipse x' P1 x <= 1
     e = k.ellipse.area
     return {**k.to_json_dict(), "u_max": float(net.u_max), "nu_bound": loop.plant.nu_bound,
             "certified_to_kernel": area / k.area if k.area > 0 else None,
