@@ -29,7 +29,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 BENCHMARKS = ("sdp_solve", "rollout_throughput", "validate_throughput", "training",
-              "bounds_widths")
+              "bounds_widths", "viability_kernel")
 """Benchmark modules of this directory, in table order (each: ``ROWS`` and ``rows(quick)``).
 Add new ones here."""
 

@@ -37,7 +37,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.ndimage
+import scipy.sparse
 
 from jaxverify._progress import progress_line
 from jaxverify.errors import SettingError, ShapeError
@@ -96,7 +96,7 @@ class ViabilityKernel:
                 "settled": self.settled, "box_limited": self.box_limited}
 
 
-def _input_levels(m: int, u_max: float, inputs: int) -> np.ndarray:
+def input_levels(m: int, u_max: float, inputs: int) -> np.ndarray:
     levels = np.linspace(-u_max, u_max, inputs)
     return np.array(list(itertools.product(levels, repeat=m)), np.float64).reshape(-1, m)
 
@@ -123,8 +123,32 @@ def _axes(axes) -> tuple[np.ndarray, np.ndarray]:
     return a0, a1
 
 
-def _value_iteration(plant, levels, a0, a1, max_iterations, line):
-    """``(V <= 0, min_u g, iterations, settled)`` on the grid ``a0 x a1``."""
+def interpolation(coords, shape) -> scipy.sparse.csr_array:
+    """The bilinear interpolation at every level's steps as one sparse matrix: row
+    ``l * N + k`` holds the four weights of the grid values around the step of point ``k``
+    under level ``l`` (``coords``: per level, the steps' fractional grid indices, within the
+    grid), so that one product interpolates ``V`` at all of them (as
+    ``scipy.ndimage.map_coordinates(V, c, order=1)`` does level by level, 3-4x slower)."""
+    size = shape[0] * shape[1]
+    columns, weights = [], []
+    for c0, c1 in coords:
+        i = np.minimum(np.floor(c0).astype(np.int64), shape[0] - 2)
+        j = np.minimum(np.floor(c1).astype(np.int64), shape[1] - 2)
+        t0, t1 = c0 - i, c1 - j
+        k = i * shape[1] + j
+        columns.append(np.stack([k, k + 1, k + shape[1], k + shape[1] + 1], -1))
+        weights.append(np.stack([(1 - t0) * (1 - t1), (1 - t0) * t1, t0 * (1 - t1), t0 * t1],
+                                -1))
+    rows = len(coords) * size
+    return scipy.sparse.csr_array(
+        (np.concatenate(weights).ravel(), np.concatenate(columns).ravel().astype(np.int32),
+         np.arange(0, 4 * rows + 1, 4, dtype=np.int64)), shape=(rows, size))
+
+
+def grid_steps(plant, levels, a0, a1):
+    """Per input level, at every point of the grid ``a0 x a1`` (flattened, ``a1`` fastest):
+    the premise's margin ``g``, the step's fractional grid indices (clamped to the grid) and
+    the floor of ``V`` there (``g``, or beyond the box :func:`_beyond_the_box`)."""
     A, B, F, C, D = (np.asarray(getattr(plant, k), np.float64)
                      for k in ("A_Gamma", "B_Gamma", "F_Gamma", "C_Gamma", "D_Gamma"))
     phi = float(plant.nu_bound)
@@ -140,17 +164,21 @@ def _value_iteration(plant, levels, a0, a1, max_iterations, line):
                                     np.interp(y[:, 1], a1, np.arange(len(a1)))]))
             floors.append(np.maximum(margins[-1], _beyond_the_box(y, a0, a1, C, D, levels,
                                                                   phi)))
+    return margins, coords, floors
+
+
+def _value_iteration(plant, levels, a0, a1, max_iterations, line):
+    """``(V <= 0, min_u g, iterations, settled)`` on the grid ``a0 x a1``."""
+    margins, coords, floors = grid_steps(plant, levels, a0, a1)
     shape = (len(a0), len(a1))
     g_min = np.min(margins, axis=0).reshape(shape)
-    V = g_min.copy()
+    step = interpolation(coords, shape)
+    floors = np.stack(floors)
+    V = g_min.ravel()
     same = 0
     for it in range(1, max_iterations + 1):
         before = V <= 0
-        V_next = np.full(V.size, np.inf)
-        for floor, c in zip(floors, coords):
-            after = scipy.ndimage.map_coordinates(V, c, order=1, mode="nearest")
-            V_next = np.minimum(V_next, np.maximum(floor, after))
-        V_next = V_next.reshape(shape)
+        V_next = np.maximum(floors, (step @ V).reshape(floors.shape)).min(axis=0)
         unchanged = np.array_equal(V_next, V)
         V = V_next
         same = same + 1 if np.array_equal(before, V <= 0) else 0
@@ -158,8 +186,8 @@ def _value_iteration(plant, levels, a0, a1, max_iterations, line):
                     f"[{a1[0]:.3g}, {a1[-1]:.3g}], iteration {it}, {int((V <= 0).sum())} "
                     f"points in the kernel")
         if unchanged or same >= SETTLED_ITERATIONS:
-            return V <= 0, g_min, it, True
-    return V <= 0, g_min, max_iterations, False
+            return (V <= 0).reshape(shape), g_min, it, True
+    return (V <= 0).reshape(shape), g_min, max_iterations, False
 
 
 def viability_kernel(plant: Plant, u_max: float, axes, *, grow_rounds: int = 0,
@@ -199,7 +227,7 @@ def viability_kernel(plant: Plant, u_max: float, axes, *, grow_rounds: int = 0,
         raise SettingError(f"expected inputs >= 2, max_iterations >= 1 and grow_rounds >= 0, "
                            f"got {inputs}, {max_iterations} and {grow_rounds}")
     a0, a1 = _axes(axes)
-    levels = _input_levels(m, float(u_max), int(inputs))
+    levels = input_levels(m, float(u_max), int(inputs))
     line = progress_line(progress, "viability_kernel")
     try:
         for round_ in range(int(grow_rounds) + 1):

@@ -98,3 +98,24 @@ def test_bad_input_is_refused(bad, error, words):
             "axes": (np.linspace(-1, 1, 5), np.linspace(-1, 1, 5))} | bad
     with pytest.raises(error, match=words):
         viability_kernel(args.pop("plant"), args.pop("u_max"), args.pop("axes"), **args)
+
+
+def test_one_sparse_product_interpolates_as_map_coordinates():
+    """The value iteration's operator (all input levels' bilinear interpolations in one sparse
+    matrix) gives what scipy.ndimage.map_coordinates(order=1) gives level by level, at the
+    pendulum's steps, including those clamped to the grid's faces."""
+    import scipy.ndimage
+
+    from jaxverify.validation.viability import grid_steps, input_levels, interpolation
+
+    plant = jv.pendulum(phi=1.0, profile="sound").plant
+    a0, a1 = np.linspace(-1, 1, 23), np.linspace(-3, 3, 31)  # steps leave this box in x2
+    levels = input_levels(1, 0.7, 5)
+    _, coords, _ = grid_steps(plant, levels, a0, a1)
+    assert any(c[1].max() == len(a1) - 1 for c in coords)  # some steps clamped to a face
+    V = np.random.default_rng(0).normal(size=(len(a0), len(a1)))
+    got = (interpolation(coords, V.shape) @ V.ravel()).reshape(len(levels), -1)
+    for level, c in zip(got, coords):
+        np.testing.assert_allclose(level, scipy.ndimage.map_coordinates(V, c, order=1,
+                                                                        mode="nearest"),
+                                   rtol=0, atol=1e-12)
