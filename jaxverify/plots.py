@@ -363,7 +363,8 @@ def add_ellipse(ax, P1, label: str | None = None, **style):
 def plot_training(records: list[dict], path=None):
     """Certified training per outer step (``jaxverify train``'s ``log.jsonl``): the loss, the
     training-time certified area (not a certificate: the final one is computed anew) and the
-    imitation MSE; steps where phase 1 ran (no certificate) are marked."""
+    imitation MSE; steps where phase 1 ran (no certificate) and backtracks (``--patience``) are
+    marked."""
     steps = np.array([r["step"] for r in records if "mse" in r])
     get = lambda key: np.array([np.nan if r.get(key) is None else r[key]  # noqa: E731
                                 for r in records if "mse" in r], np.float64)
@@ -377,8 +378,13 @@ def plot_training(records: list[dict], path=None):
     infeasible = [r["step"] for r in records if r.get("phase") == "phase1"]
     for s in infeasible:
         axes[1].axvline(s, color="tab:red", alpha=0.3, lw=0.8)
-    axes[0].set_title("certified training" + (f" (red: {len(infeasible)} steps without a "
-                                              f"certificate, phase 1)" if infeasible else ""),
+    backtracks = [r["step"] for r in records if r.get("backtrack")]
+    for s in backtracks:
+        axes[1].axvline(s, color="tab:green", alpha=0.6, lw=0.8, ls="--")
+    notes = ([f"red: {len(infeasible)} steps without a certificate, phase 1"] if infeasible
+             else []) + ([f"green: {len(backtracks)} backtracks to the best step"]
+                         if backtracks else [])
+    axes[0].set_title("certified training" + (f" ({'; '.join(notes)})" if notes else ""),
                       fontsize=9, loc="left")
     axes[-1].set_xlabel("outer step")
     return _done(fig, path)

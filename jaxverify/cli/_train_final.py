@@ -392,6 +392,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
         rows[1]["rms_u_change_on_imitation_ellipse"] = float(np.sqrt(np.mean(du ** 2)))
     solves = max((r.get("solves", 0) for r in records), default=0)
     summary = {"rows": rows, "viability_kernel": kernel, "training_sdp_solves": solves,
+               "training_backtracks": sum(bool(r.get("backtrack")) for r in records),
                "training_seconds": sum(r.get("step_s", 0.0) for r in records),
                "final_stage_seconds": time.perf_counter() - t0,
                "trained": {"eps1": trained.eps1, "eps2": trained.eps2,

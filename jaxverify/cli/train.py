@@ -7,7 +7,7 @@ Stages (``--stage``, default ``all``), each reading what the earlier ones wrote 
 * ``imitate``: a bias-free MLP fitted with Adam -> ``imitation/`` (CSV weights), ``imitation.json``;
 * ``certified``: SDP solve + dual gradient per step -> ``log.jsonl`` (one line per step),
   ``checkpoint.msgpack`` + ``checkpoint.json`` after every step (``--resume`` continues),
-  ``best.npz`` (the certified parameters with the lowest loss);
+  ``best.npz`` (the parameters of the best certified step, :func:`jaxverify.training.score`);
 * ``final``: the best weights certified anew -> ``weights/``, ``weights.npz``,
   ``certificate.json``, ``certificate_imitation.json`` (the imitation-only network, for the
   comparison), ``validation.json``, ``pareto.json``, ``summary.json`` and the figures
@@ -120,14 +120,20 @@ SETTINGS = (
                                       "dual ascent (none: the loss MSE + lam * term)"),
     ("mse_floor", float, 1e-4, None, "certified: the smallest MSE budget (RMS 0.01 in u)"),
     ("mse_constraint", str, "dual", None, "certified: how the MSE budget is held: dual "
-                                          "(ascent on the MSE's weight in the loss) or "
+                                          "(ascent on the MSE's weight in the loss), "
                                           "projection (that, and each step projected onto "
-                                          "the budget: the MSE never exceeds it)"),
+                                          "the budget: the MSE never exceeds it) or "
+                                          "preconditioned (projected in Adam's metric: the "
+                                          "step vanishes where the area's gradient is the "
+                                          "budget's)"),
     ("lam_infeasible", float, 10.0, None, "certified: weight of phase 1's t* when no "
                                           "certificate exists"),
     ("learning_rate", float, 3e-3, 1e-3, "certified: Adam step size on the weights"),
     ("settings_learning_rate", float, 0.03, None, "certified: Adam step size on log eps1, "
                                                   "log eps2 and log delta_rho"),
+    ("patience", int, 0, None, "certified: after this many steps without a new best area, "
+                               "go back to the best step's parameters, restart Adam and halve "
+                               "the step sizes (0: never)"),
     ("search_delta_rho", _flag, True, None, "certified: start from the delta_rho of the "
                                             "largest certificate in [0.01, 2] (true/false)"),
     ("term", str, "logdet", None, "certified: logdet (area) or trace"),
@@ -296,7 +302,7 @@ def resolve(args) -> dict:
 
 CHOICES = {"expert": ("mpc", "lqr"), "region_radii": ("shared", "per-neuron"),
            "bounds": ("crown", "ibp"), "saturation": ("model", "generalized"),
-           "mse_constraint": ("dual", "projection"), "term": ("logdet", "trace")}
+           "mse_constraint": ("dual", "projection", "preconditioned"), "term": ("logdet", "trace")}
 """The values each of these settings takes: the library's (``REGION_RADII``, ``BOUNDS_METHODS``,
 ``SATURATIONS``, ``MSE_CONSTRAINTS``, ``TERMS``), repeated so that ``--help`` and the checks
 load no JAX (tests/training check that they agree)."""
@@ -314,7 +320,7 @@ def _check(cfg: dict) -> None:
                                        f"{cfg['activation']!r}")
     for flag, lo in (("samples", 1), ("epochs", 0), ("batch_size", 1),
                      ("falsify_starts", 1), ("falsify_iterations", 0),
-                     ("steps", 1), ("validate_samples", 1), ("validate_steps", 1), ("grid", 0)):
+                     ("steps", 1), ("patience", 0), ("validate_samples", 1), ("validate_steps", 1), ("grid", 0)):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=lo, integer=True)
     for flag in ("horizon", "vartheta_min", "vartheta_max"):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=1, hi=MAX_INTERVAL,
@@ -625,10 +631,10 @@ def _mse_function(cfg: dict, ds):
 _FINAL_KEYS = ("validate_samples", "validate_steps", "grid", "falsify_starts",
                "falsify_iterations", "kernel", "pareto_eps_scales", "pareto_xi_ratios")
 _TRAINING_KEYS = tuple(n for n in _NAMES if n not in _FINAL_KEYS)
-_BEFORE_THE_SETTING = {"mse_constraint": "dual"}
+_BEFORE_THE_SETTING = {"mse_constraint": "dual", "patience": 0}
 """What a checkpoint written before a setting existed did, for ``--resume`` to compare with:
 ``--mse-constraint`` came with ``projection``; before it, the budget was always held by the
-dual weight."""
+dual weight. Before ``--patience``, runs never backtracked."""
 CERTIFIED_OUTPUTS = ("log.jsonl", "checkpoint.msgpack", "checkpoint.json", "best.npz",
                      "delta_rho_search.json")
 """What the certified stage writes; a fresh (not ``--resume``) certified stage removes an earlier
@@ -647,20 +653,7 @@ def certified_settings(cfg: dict):
                              settings_learning_rate=cfg["settings_learning_rate"],
                              term=cfg["term"],
                              train_eps=cfg["train_eps"], train_delta_rho=cfg["train_delta_rho"],
-                             region_radii=cfg["region_radii"])
-
-
-def _better(record: dict, best: dict, settings) -> bool:
-    """Whether a certified step beats the best so far: with an MSE budget, the largest area
-    among the steps within it (:func:`~jaxverify.training.mse_budget` of the first step's MSE);
-    without one, the lowest loss."""
-    from jaxverify.training import mse_budget
-
-    if settings.mse_budget is None:
-        return record["loss"] < best["loss"]
-    best.setdefault("mse_reference", record["mse"])
-    within = record["mse"] <= mse_budget(best["mse_reference"], settings)
-    return within and (best["step"] is None or record["area"] > best["area"])
+                             region_radii=cfg["region_radii"], patience=cfg["patience"])
 
 
 def _setting_text(value) -> str:
@@ -682,7 +675,11 @@ def _read_checkpoint(out: Path, template):
                    if not isinstance(meta, dict) or k not in meta]
         if missing:
             raise ValueError(f"{meta_path.name} without {', '.join(missing)}")
-        state = serialization.from_bytes(template, ckpt.read_bytes())
+        saved = serialization.msgpack_restore(ckpt.read_bytes())
+        absent = [k for k in template._fields if isinstance(saved, dict) and k not in saved]
+        if absent:
+            raise ValueError(f"{ckpt.name} of an older jaxverify, without {', '.join(absent)}")
+        state = serialization.from_state_dict(template, saved)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise CLIError("--resume", f"expected a readable checkpoint in {out}, got "
                                    f"{type(exc).__name__}: {exc}; drop --resume to start anew"
@@ -741,12 +738,13 @@ def _certified(cfg: dict, out: Path, resume: bool, stop: _Interrupts) -> None:
     stop.check()
     bar = _progress("certified training", stop)
     bar(0 if state is None else int(state.step), settings.steps)
+    backtracks = []  # the steps of this run that went back to the best (--patience)
 
     def on_step(new, record):
         with stop.deferred():  # the log line, best.npz and the checkpoint: all or none
             with log_path.open("a") as f:
                 f.write(json.dumps(record) + "\n")
-            if record.get("phase") == "objective" and _better(record, best, settings):
+            if record.get("best"):  # a new best by jaxverify.training.score
                 best.update(loss=record["loss"], step=record["step"], area=record["area"],
                             mse=record["mse"])
                 np.savez(out / "best.npz.tmp.npz", **{f"W{i + 1}": np.asarray(w) for i, w in
@@ -761,14 +759,19 @@ def _certified(cfg: dict, out: Path, resume: bool, stop: _Interrupts) -> None:
             write_json_atomic(meta_path, {"step": int(new.step), "config": config, "best": best,
                                           "delta_rho_start": cert.delta_rho}, indent=None)
             stop.checkpoint_steps += 1
+            if record.get("backtrack"):
+                backtracks.append(record["step"])
         bar(int(new.step), settings.steps)
 
     try:
         state = certified_training(net, mse, cert, settings, state=state, on_step=on_step)
     finally:
         bar.stop()
-    print(f"certified: {int(state.step)} steps, {int(state.solves)} SDP solves; best "
-          f"training-time step {best['step']} (area {best.get('area')}) -> {out / 'best.npz'}")
+    went_back = f", backtracked after steps {_text(tuple(backtracks)) or 'none'}" \
+        if settings.patience else ""
+    print(f"certified: {int(state.step)} steps, {int(state.solves)} SDP solves{went_back}; "
+          f"best training-time step {best['step']} (area {best.get('area')}) -> "
+          f"{out / 'best.npz'}")
 
 
 def _writable(directory: Path) -> bool:

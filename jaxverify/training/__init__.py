@@ -9,7 +9,7 @@ Stages: :mod:`~jaxverify.training.expert` -> :mod:`~jaxverify.training.imitation
 
 from jaxverify.training.certified import (
     CertificateSettings, CertifiedSettings, TrainState, certified_training, initial_state,
-    mse_budget, network_of, trained_settings,
+    mse_budget, network_of, score, trained_settings,
 )
 from jaxverify.training.codesign import (
     ParetoPoint, certify, pareto_front, pareto_sweep, search_delta_rho, transmissions,
@@ -28,7 +28,7 @@ from jaxverify.training.sensitivity import (
 
 __all__ = [
     "CertificateSettings", "CertifiedSettings", "TrainState", "certified_training",
-    "initial_state", "mse_budget", "network_of", "trained_settings",
+    "initial_state", "mse_budget", "network_of", "score", "trained_settings",
     "ParetoPoint", "certify", "pareto_front", "pareto_sweep", "search_delta_rho",
     "transmissions",
     "Dataset", "load_dataset", "sample_box", "save_dataset",

@@ -19,7 +19,13 @@ budget (the MSE falls well below ``B`` for some steps after each time it binds),
 least ``c >= 0`` such that ``MSE + <grad MSE, dW - c grad MSE> <= B``, then brought back within
 ``B`` by Newton steps on the MSE where its curvature left it above (``_project_onto_budget``).
 The MSE then never exceeds ``B``, ``w`` falls to 0 after the first steps, and the step slides
-along the budget once it binds. The floor matters when the imitation is all but
+along the budget once it binds. Near a constrained optimum, though, the loss's gradient is
+``g = -c' grad MSE`` for some ``c' >= 0``; Adam's step ``-D^-1 g`` (``D`` its elementwise
+``sqrt(v_hat) + eps``) then lies along ``D^-1 grad MSE``, and the Euclidean projection leaves
+its part along the budget, which need not lower ``v``: the run drifts along the budget and the
+area falls. ``mse_constraint="preconditioned"`` projects in Adam's metric instead,
+``dW - c D^-1 grad MSE``: the step is then Adam's step of the Lagrangian ``v + c MSE``, which
+vanishes at such a point. The floor matters when the imitation is all but
 exact (MSE ~1e-6 on the pendulum's MPC data): one Adam step alone moves the MSE further. The gradient of
 ``v`` comes from the duals (:mod:`jaxverify.training.sensitivity`). ``log det`` is concave in
 ``P_1``; as in :mod:`jaxverify.certificates.objectives` each solve minimises the tangent
@@ -28,7 +34,13 @@ carried across steps), whose envelope gradient is that of ``log det P_1`` when `
 
 An SDP failure (no point from the solve nor from phase 1) is logged, the parameters return to
 the last certified ones and the learning rate is halved (``retry_shrink``), at most
-``max_retries`` times in a row. A training-time value is never a certificate: the caller
+``max_retries`` times in a row. With ``patience K`` (opt-in), K steps without a new best
+(:func:`score`: the largest area within the MSE budget) backtrack: the parameters and the
+tangent's weight return to the best step's, Adam restarts and the learning rate is multiplied by
+``retry_shrink``. The best step's solve is then repeated with its own ``P_1`` feasible, so the
+run resumes from the best area instead of sliding on from where Adam's momentum took it (at
+phi 2 the area peaked and then fell for 60 steps with the MSE pinned at its budget: README,
+"Backtracking"). A training-time value is never a certificate: the caller
 certifies the final weights from scratch (:func:`jaxverify.certificates.certify_event_triggered`).
 """
 
@@ -59,7 +71,10 @@ from jaxverify.training.sensitivity import gradient_function, phase1, sensitivit
 TERMS = ("logdet", "trace")
 REGION_RADII = ("shared", "per-neuron")
 SATURATIONS = ("model", "generalized")
-MSE_CONSTRAINTS = ("dual", "projection")
+MSE_CONSTRAINTS = ("dual", "projection", "preconditioned")
+ADAM_B2, ADAM_EPS = 0.999, 1e-8
+"""Adam's second-moment decay and denominator offset (optax's defaults), named because the
+``"preconditioned"`` projection uses Adam's metric ``1 / (sqrt(v_hat) + eps)``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,7 +157,7 @@ class CertifiedSettings:
             pendulum's u_max).
         mse_constraint: how the budget is held: ``"dual"`` (ascent on the MSE's weight) or
             ``"projection"`` (that, and each step projected onto the budget; module
-            docstring).
+            docstring) or ``"preconditioned"`` (projected in Adam's metric).
         learning_rate: Adam's step size on the weights.
         settings_learning_rate: Adam's step size on ``log eps`` and ``log delta_rho``.
         term: ``"logdet"`` (the area) or ``"trace"``.
@@ -151,8 +166,11 @@ class CertifiedSettings:
             ellipse's bound ``|W_1j x| <= delta_rho`` against the sectors' looseness.
         region_radii: ``"shared"`` (one delta_rho) or ``"per-neuron"`` (one ``p_bar_j`` per
             first-layer neuron, trained each, from the shared start).
-        retry_shrink: learning-rate factor after an SDP failure.
+        retry_shrink: learning-rate factor after an SDP failure, and after a backtrack.
         max_retries: consecutive failures before giving up.
+        patience: backtrack after this many steps without a new best (0: never). A backtrack
+            returns the parameters and the tangent's weight to the best step's, restarts Adam
+            and multiplies the learning rate by ``retry_shrink`` (module docstring).
     """
 
     steps: int = 40
@@ -169,6 +187,7 @@ class CertifiedSettings:
     region_radii: str = "shared"
     retry_shrink: float = 0.5
     max_retries: int = 4
+    patience: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 0:
@@ -192,6 +211,10 @@ class CertifiedSettings:
         if isinstance(self.max_retries, bool) or not isinstance(self.max_retries, int) \
                 or self.max_retries < 0:
             raise SettingError(f"expected max_retries an int >= 0, got {self.max_retries!r}")
+        if isinstance(self.patience, bool) or not isinstance(self.patience, int) \
+                or self.patience < 0:
+            raise SettingError(f"expected patience an int >= 0 (0: no backtracking), got "
+                               f"{self.patience!r}")
 
 
 class TrainState(NamedTuple):
@@ -212,6 +235,10 @@ class TrainState(NamedTuple):
         solves: SDP solves so far.
         mse_weight: ``w_k`` of the MSE budget (1 at the start).
         mse_reference: ``MSE_0`` (NaN before the first step).
+        best_score: the best step's score (:func:`score`; -inf before the first).
+        best: the parameters certified at the best step (the start's before it).
+        best_p1_weight: the tangent's weight after the best step (its ``P_1^-1``).
+        since_best: steps since the best one (or since the last backtrack).
     """
 
     step: int
@@ -224,6 +251,10 @@ class TrainState(NamedTuple):
     solves: int
     mse_weight: float = 1.0
     mse_reference: float = math.nan
+    best_score: float = -math.inf
+    best: dict | None = None
+    best_p1_weight: np.ndarray | None = None
+    since_best: int = 0
 
 
 def initial_state(net: Network, cert: CertificateSettings,
@@ -237,9 +268,10 @@ def initial_state(net: Network, cert: CertificateSettings,
         if cert.saturation == "generalized":
             start = B0_START if cert.saturation_b0 is None else cert.saturation_b0
             theta["sat_b0"] = jnp.broadcast_to(jnp.asarray(start, jnp.float64), (net.m,))
-        opt_state = optax.scale_by_adam().init(theta)
+        opt_state = _adam().init(theta)
     n = net.n
-    return TrainState(0, theta, opt_state, 1.0, np.eye(n), theta, 0, 0, 1.0, math.nan)
+    return TrainState(0, theta, opt_state, 1.0, np.eye(n), theta, 0, 0, 1.0, math.nan,
+                      -math.inf, theta, np.eye(n), 0)
 
 
 def _radii(delta_rho, a1: int, region_radii: str) -> jax.Array:
@@ -287,13 +319,14 @@ def mse_scale(reference: float, settings: CertifiedSettings) -> float:
 
 
 def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget: float,
-                         mse_grad: Callable[[dict], tuple], restorations: int = 5,
-                         halvings: int = 10) -> tuple[dict, dict]:
+                         mse_grad: Callable[[dict], tuple], metric: list | None = None,
+                         restorations: int = 5, halvings: int = 10) -> tuple[dict, dict]:
     """``new`` with its weight step ``dW = new - old`` held within the MSE budget (``value`` and
     ``grads``: the MSE and its gradient at ``old``; ``mse_grad``: theta -> both), and how.
 
-    1. The step is projected onto the linearised budget: ``dW - c grad MSE`` with the least
-       ``c >= 0`` such that ``value + <grad MSE, dW - c grad MSE> <= budget``.
+    1. The step is projected onto the linearised budget: ``dW - c M grad MSE`` with the least
+       ``c >= 0`` such that ``value + <grad MSE, dW - c M grad MSE> <= budget``; ``M`` is the
+       identity, or ``metric`` (per weight, elementwise: Adam's ``1 / (sqrt(v_hat) + eps)``).
     2. The linearisation misses the MSE's curvature: while the MSE is above the budget, a Newton
        step on ``MSE = (1 - 1e-3) budget`` along the gradient there, at most ``restorations``.
     3. If the MSE is still above the budget and ``old`` was within it, the step is halved
@@ -303,11 +336,12 @@ def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget
     def moved(weights):
         return {**new, "weights": weights}
 
-    norm2 = sum(float(jnp.vdot(g, g)) for g in grads)
+    directions = grads if metric is None else [m * g for m, g in zip(metric, grads)]
+    norm2 = sum(float(jnp.vdot(g, d)) for g, d in zip(grads, directions))
     predicted = value + sum(float(jnp.vdot(g, n - o))
                             for g, n, o in zip(grads, new["weights"], old["weights"]))
     shift = max(0.0, (predicted - budget) / norm2) if norm2 > 0.0 else 0.0
-    trial = moved([w - shift * g for w, g in zip(new["weights"], grads)])
+    trial = moved([w - shift * d for w, d in zip(new["weights"], directions)])
     how = {"mse_projection": shift, "mse_restorations": 0, "mse_step": 1.0}
     while True:  # at most `restorations` Newton steps; `m` is the MSE at `trial` after it
         m, g = mse_grad(trial)
@@ -327,6 +361,30 @@ def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget
             return shorter, how
     how["mse_step"] = 0.0
     return moved(list(old["weights"])), how
+
+
+def score(record: dict, reference: float, settings: CertifiedSettings) -> float:
+    """How good a step's record is, larger better (-inf: not a candidate): with an MSE budget,
+    the training-time area of a certified step within :func:`mse_budget` (``reference``: MSE_0);
+    without one, minus its loss."""
+    if record.get("phase") != "objective":
+        return -math.inf
+    if settings.mse_budget is None:
+        return -record["loss"]
+    within = record["mse"] <= mse_budget(reference, settings)
+    area = record["area"]
+    return area if within and area is not None and math.isfinite(area) else -math.inf
+
+
+def _adam() -> optax.GradientTransformation:
+    return optax.scale_by_adam(b2=ADAM_B2, eps=ADAM_EPS)
+
+
+def _adam_metric(opt_state) -> list:
+    """Per weight matrix, Adam's elementwise step scale ``1 / (sqrt(v_hat) + eps)`` after the
+    update that made ``opt_state`` (``v_hat``: the bias-corrected second moment)."""
+    correction = 1.0 - ADAM_B2 ** float(opt_state.count)
+    return [1.0 / (jnp.sqrt(v / correction) + ADAM_EPS) for v in opt_state.nu["weights"]]
 
 
 def _area(P1: np.ndarray) -> float:
@@ -361,7 +419,7 @@ def certified_training(
     options = SolverOptions() if options is None else options
     loop = cert.loop()
     state = initial_state(net, cert, settings) if state is None else state
-    optimizer = optax.scale_by_adam()
+    optimizer = _adam()
 
     def build(theta):
         eps = jnp.exp(theta["log_eps"]) if settings.train_eps else (None, None)
@@ -434,7 +492,7 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     mse_value = float(mse_value)
     reference = mse_value if math.isnan(float(state.mse_reference)) else float(state.mse_reference)
     weight = float(state.mse_weight)
-    project = settings.mse_budget is not None and settings.mse_constraint == "projection"
+    project = settings.mse_budget is not None and settings.mse_constraint != "dual"
     if settings.mse_budget is None:
         factor, next_mse_weight = 1.0, weight
     else:
@@ -455,8 +513,10 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     theta = jax.tree_util.tree_map(lambda p, u, r: p - r * state.lr_scale * u, theta, updates,
                                    rates)
     if project:
+        metric = _adam_metric(opt_state) if settings.mse_constraint == "preconditioned" \
+            else None
         theta, how = _project_onto_budget(state.theta, theta, mse_value, mse_grads["weights"],
-                                          mse_budget(reference, settings), mse_grad)
+                                          mse_budget(reference, settings), mse_grad, metric)
         record.update(how)
     if b0_next is not None:
         theta = {**theta, "sat_b0": b0_next}
@@ -467,5 +527,26 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
                   solve_s=t1 - t0, sensitivity_s=t2 - t1, step_s=time.perf_counter() - t0,
                   solves=solves, lr_scale=state.lr_scale)
     new = TrainState(state.step + 1, theta, opt_state, state.lr_scale, next_weight, certified,
-                     0, solves, next_mse_weight, reference)
+                     0, solves, next_mse_weight, reference, state.best_score, state.best,
+                     state.best_p1_weight, state.since_best + 1)
+    value = score(record, reference, settings)
+    record["best"] = value > state.best_score
+    if record["best"]:
+        new = new._replace(best_score=value, best=state.theta, best_p1_weight=next_weight,
+                           since_best=0)
+    elif settings.patience and new.since_best >= settings.patience:
+        new = _backtrack(new, optimizer, settings)
+        record.update(backtrack=True, next_lr_scale=new.lr_scale)
     return new, record
+
+
+def _backtrack(state: TrainState, optimizer, settings: CertifiedSettings) -> TrainState:
+    """``state`` returned to its best step's parameters and tangent weight (where that step's
+    ``P_1`` is feasible again, with ``sat_b0`` its linearisation point, so that the next solve
+    certifies at least its area, to the solver's accuracy), with Adam
+    restarted (its moments carry the push that led away) and the learning rate times
+    ``retry_shrink``."""
+    return state._replace(theta=state.best, certified=state.best,
+                          p1_weight=state.best_p1_weight,
+                          opt_state=optimizer.init(state.best),
+                          lr_scale=state.lr_scale * settings.retry_shrink, since_best=0)

@@ -1,6 +1,7 @@
 """Certified training on a small network: the training-time area grows, the parameters move in
 eps and delta_rho, a resumed run equals an uninterrupted one, and an SDP failure returns to the
-last certified parameters and, repeated, stops with a SolverError."""
+last certified parameters and, repeated, stops with a SolverError; with patience, a step
+without a new best backtracks to the best one."""
 
 import dataclasses
 
@@ -13,7 +14,7 @@ from jaxverify import forward, network_from_weights
 from jaxverify.errors import SettingError, SolverError
 from jaxverify.sdp import SolverOptions
 from jaxverify.training import (
-    CertificateSettings, CertifiedSettings, certified_training, trained_settings,
+    CertificateSettings, CertifiedSettings, certified_training, score, trained_settings,
 )
 from tests.helpers import lqr_weights
 
@@ -119,10 +120,69 @@ def test_projection_holds_the_mse_budget_at_every_step():
     budget = 2e-5
     settings = CertifiedSettings(steps=6, lam=0.05, learning_rate=1e-2, mse_floor=budget)
     _, dual = _run(settings)
-    _, projected = _run(dataclasses.replace(settings, mse_constraint="projection"))
     assert max(r["mse"] for r in dual) > budget
-    assert all(r["mse"] <= budget for r in projected[1:])
-    assert any(r["mse_projection"] > 0 for r in projected)
-    assert projected[-1]["area"] > 1.02 * projected[0]["area"]
+    for how in ("projection", "preconditioned"):
+        _, projected = _run(dataclasses.replace(settings, mse_constraint=how))
+        assert all(r["mse"] <= budget for r in projected[1:]), how
+        assert any(r["mse_projection"] > 0 for r in projected), how
+        assert projected[-1]["area"] > 1.02 * projected[0]["area"], how
     with pytest.raises(SettingError, match="mse_constraint"):
         CertifiedSettings(mse_constraint="penalty")
+
+
+def test_score_is_the_area_within_the_budget():
+    budgeted, free = CertifiedSettings(mse_floor=1e-4), CertifiedSettings(mse_budget=None)
+    step = {"phase": "objective", "area": 2.0, "mse": 1e-4, "loss": 0.3}
+    assert score(step, 0.0, budgeted) == 2.0
+    assert score({**step, "mse": 2e-4}, 0.0, budgeted) == -np.inf  # over the floor's budget
+    assert score({**step, "mse": 2e-4}, 2e-4, budgeted) == 2.0  # within 1.5 x MSE_0
+    assert score({**step, "phase": "phase1", "area": None}, 0.0, budgeted) == -np.inf
+    assert score(step, 0.0, free) == -0.3
+
+
+def test_patience_backtracks_to_the_best_step():
+    """A large step leaves the MSE budget (the floor: the start imitates exactly), so step 2 is
+    no new best; with patience 1 the run returns to step 1's parameters with a restarted Adam
+    and half the step, and step 3, solved there with step 1's P_1 feasible, certifies at least
+    step 1's area. Without patience the run goes on from step 2."""
+    settings = CertifiedSettings(steps=3, lam=0.05, learning_rate=0.3, patience=1)
+    net, mse = _setup()
+    seen = []
+    certified_training(net, mse, CERT, settings, on_step=lambda s, r: seen.append((s, r)))
+    (s1, r1), (s2, r2), (s3, r3) = seen
+    assert r1["best"] and not r2["best"] and r2["backtrack"] and "backtrack" not in r1
+    assert r2["mse"] > settings.mse_floor and r2["area"] is not None
+    assert s2.lr_scale == 0.5 and r2["next_lr_scale"] == 0.5 and s2.since_best == 0
+    assert int(s2.opt_state.count) == 0 and int(s1.opt_state.count) == 1
+    for a, b in zip(jax.tree_util.tree_leaves(s2.theta), jax.tree_util.tree_leaves(s1.best)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(s2.p1_weight, s1.best_p1_weight)
+    assert r3["phase"] == "objective" and r3["area"] >= r1["area"] * (1 - 1e-4)  # IPM accuracy
+    assert r3["lr_scale"] == 0.5
+    _, plain = _run(dataclasses.replace(settings, patience=0))
+    assert not any(r.get("backtrack") for r in plain) and plain[2]["lr_scale"] == 1.0
+    with pytest.raises(SettingError, match="patience"):
+        CertifiedSettings(patience=-1)
+
+
+def test_the_preconditioned_projection_stops_where_the_step_is_the_budgets_normal():
+    """At the budget, a step along Adam's metric times grad MSE (Adam's step where the loss's
+    gradient is a multiple of -grad MSE: a constrained optimum) is removed whole in that
+    metric, while the Euclidean projection leaves a drift along the budget."""
+    from jaxverify.training.certified import _project_onto_budget
+
+    with jax.enable_x64(True):
+        old = {"weights": [jnp.asarray([[0.3, -0.2], [0.1, 0.4]])]}
+        mse_grad = jax.jit(jax.value_and_grad(lambda th: jnp.sum(th["weights"][0] ** 2)))
+        value, grads = mse_grad(old)
+        metric = [jnp.asarray([[1.0, 4.0], [0.5, 2.0]])]
+        new = {"weights": [old["weights"][0] + 0.05 * metric[0] * grads["weights"][0]]}
+        stays, how = _project_onto_budget(old, new, float(value), grads["weights"],
+                                          float(value), mse_grad, metric)
+        np.testing.assert_allclose(np.asarray(stays["weights"][0]),
+                                   np.asarray(old["weights"][0]), atol=1e-12)
+        assert how["mse_projection"] == pytest.approx(0.05) and how["mse_restorations"] == 0
+        drifts, _ = _project_onto_budget(old, new, float(value), grads["weights"],
+                                         float(value), mse_grad)
+        moved = float(jnp.abs(drifts["weights"][0] - old["weights"][0]).max())
+        assert moved > 1e-3 and float(mse_grad(drifts)[0]) <= float(value)

@@ -240,6 +240,8 @@ def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_pat
     (["--xi-ratio", "nan"], None, "--xi-ratio"),
     (["--mse-budget", "0"], None, "--mse-budget"),
     (["--mse-constraint", "penalty"], None, "--mse-constraint"),
+    (["--patience", "-1"], None, "--patience"),
+    ([], "patience = 2.5\n", "--patience"),
     (["--settings-learning-rate", "-1"], None, "--settings-learning-rate"),
     (["--activation", "foo"], None, "--activation"),
     (["--box", "inf,1"], None, "--box"),
@@ -336,7 +338,7 @@ def test_resume_refuses_other_settings_and_reads_an_older_checkpoint(quick_run, 
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     # a checkpoint from before --mse-constraint existed held the budget by the dual weight
     meta = json.loads((out / "checkpoint.json").read_text())
-    del meta["config"]["mse_constraint"]
+    del meta["config"]["mse_constraint"], meta["config"]["patience"]  # nor --patience
     (out / "checkpoint.json").write_text(json.dumps(meta))
     code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
                               "certified", "--resume")
@@ -344,6 +346,27 @@ def test_resume_refuses_other_settings_and_reads_an_older_checkpoint(quick_run, 
     code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
                            "certified", "--resume", "--mse-constraint", "projection")
     assert code == 2 and "--mse-constraint projection (checkpoint: dual)" in err
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                           "certified", "--resume", "--patience", "3")
+    assert code == 2 and "--patience 3 (checkpoint: 0)" in err
+
+
+def test_a_checkpoint_of_an_older_state_is_refused_naming_what_it_lacks(quick_run, tmp_path,
+                                                                        capsys):
+    from flax import serialization
+
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    saved = serialization.msgpack_restore((out / "checkpoint.msgpack").read_bytes())
+    for key in ("best_score", "best", "best_p1_weight", "since_best"):  # before --patience
+        del saved[key]
+    (out / "checkpoint.msgpack").write_bytes(serialization.msgpack_serialize(saved))
+    code, _, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                           "certified", "--resume")
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "--resume" in err and "without best_score, best, best_p1_weight, since_best" in err
+    assert "drop --resume" in err
 
 
 def test_the_expert_line_counts_the_states_without_an_action_by_status(tmp_path, capsys):
@@ -392,3 +415,34 @@ def test_the_kernel_is_left_out_where_it_does_not_apply(capsys):
     assert _viability_kernel(0, cert, loop3, net) is None
     assert _viability_kernel(201, SimpleNamespace(verified=False), loop3, net) is None
     assert capsys.readouterr().out == ""
+
+
+def test_patience_backtracks_and_says_when(quick_run, tmp_path, capsys):
+    """--patience 1 with a large step (the quick network's MSE leaves its floor budget): the
+    steps that went back are printed as the log records them, the step after each certifies
+    the best area before it again (to the solver's accuracy), and the checkpoint names the
+    best step."""
+    import numpy as np
+
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage",
+                              "certified", "--patience", "1", "--learning-rate", "0.1",
+                              "--search-delta-rho", "false")
+    assert code == 0, err
+    records = _lines(out / "log.jsonl")
+    went_back = [r["step"] for r in records if r.get("backtrack")]
+    assert went_back and f"backtracked after steps {','.join(map(str, went_back))};" in text
+    best_area = -np.inf
+    for before, after in zip(records, records[1:]):
+        if before["best"]:
+            best_area = before["area"]
+        if before.get("backtrack"):  # the best step's P1 is feasible again: the solve gives
+            # at least its area, to the IPM's stopping accuracy (its gap and stagnation tests)
+            assert after["area"] >= best_area * (1 - 1e-4)
+            assert after["lr_scale"] == before["lr_scale"] / 2
+    last_best = max((r for r in records if r["best"]), key=lambda r: r["step"])
+    meta = json.loads((out / "checkpoint.json").read_text())
+    assert meta["best"]["step"] == last_best["step"] and meta["best"]["area"] == last_best["area"]
+    assert last_best["area"] == max(r["area"] for r in records if r["best"])
