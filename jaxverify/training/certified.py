@@ -35,7 +35,7 @@ carried across steps), whose envelope gradient is that of ``log det P_1`` when `
 An SDP failure (no point from the solve nor from phase 1) is logged, the parameters return to
 the last certified ones and the learning rate is halved (``retry_shrink``), at most
 ``max_retries`` times in a row. With ``patience K`` (opt-in), K steps without a new best
-(:func:`score`: the largest area within the MSE budget) backtrack: the parameters and the
+(:func:`score`: the largest ellipse within the MSE budget) backtrack: the parameters and the
 tangent's weight return to the best step's, Adam restarts and the learning rate is multiplied by
 ``retry_shrink``. The best step's solve is then repeated with its own ``P_1`` feasible, so the
 run resumes from the best area instead of sliding on from where Adam's momentum took it (at
@@ -235,7 +235,7 @@ class TrainState(NamedTuple):
         solves: SDP solves so far.
         mse_weight: ``w_k`` of the MSE budget (1 at the start).
         mse_reference: ``MSE_0`` (NaN before the first step).
-        best_score: the best step's score (:func:`score`; -inf before the first).
+        best_score: the best step's :func:`score` (-inf before the first).
         best: the parameters certified at the best step (the start's before it).
         best_p1_weight: the tangent's weight after the best step (its ``P_1^-1``).
         since_best: steps since the best one (or since the last backtrack).
@@ -365,15 +365,15 @@ def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget
 
 def score(record: dict, reference: float, settings: CertifiedSettings) -> float:
     """How good a step's record is, larger better (-inf: not a candidate): with an MSE budget,
-    the training-time area of a certified step within :func:`mse_budget` (``reference``: MSE_0);
+    ``-log det P_1`` of a certified step within :func:`mse_budget` (``reference``: MSE_0), the
+    training-time ellipsoid's size in any dimension (the area's order with two states);
     without one, minus its loss."""
     if record.get("phase") != "objective":
         return -math.inf
     if settings.mse_budget is None:
         return -record["loss"]
     within = record["mse"] <= mse_budget(reference, settings)
-    area = record["area"]
-    return area if within and area is not None and math.isfinite(area) else -math.inf
+    return -record["logdet_P1"] if within else -math.inf
 
 
 def _adam() -> optax.GradientTransformation:

@@ -130,12 +130,15 @@ def test_projection_holds_the_mse_budget_at_every_step():
         CertifiedSettings(mse_constraint="penalty")
 
 
-def test_score_is_the_area_within_the_budget():
+def test_score_is_the_ellipsoid_within_the_budget():
     budgeted, free = CertifiedSettings(mse_floor=1e-4), CertifiedSettings(mse_budget=None)
-    step = {"phase": "objective", "area": 2.0, "mse": 1e-4, "loss": 0.3}
-    assert score(step, 0.0, budgeted) == 2.0
+    step = {"phase": "objective", "area": 2.0, "logdet_P1": 0.5, "mse": 1e-4, "loss": 0.3}
+    larger = {**step, "area": 3.0, "logdet_P1": 0.1}
+    assert score(larger, 0.0, budgeted) > score(step, 0.0, budgeted) == -0.5
+    # three states: no area (NaN), the volume still orders the steps
+    assert score({**larger, "area": np.nan}, 0.0, budgeted) > score(step, 0.0, budgeted)
     assert score({**step, "mse": 2e-4}, 0.0, budgeted) == -np.inf  # over the floor's budget
-    assert score({**step, "mse": 2e-4}, 2e-4, budgeted) == 2.0  # within 1.5 x MSE_0
+    assert score({**step, "mse": 2e-4}, 2e-4, budgeted) == -0.5  # within 1.5 x MSE_0
     assert score({**step, "phase": "phase1", "area": None}, 0.0, budgeted) == -np.inf
     assert score(step, 0.0, free) == -0.3
 
