@@ -72,7 +72,8 @@ def measure(quick: bool) -> dict:
             "kernel_iterations": kernel.iterations, "kernel_settled": kernel.settled}
 
 
-ROWS = ("viability kernel iteration: map_coordinates per level / one sparse product",)
+ROWS = ("viability kernel, interpolation per iteration: map_coordinates per level / one sparse "
+        "product",)
 """The row of benchmarks/run.py's table."""
 
 

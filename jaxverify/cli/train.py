@@ -131,9 +131,10 @@ SETTINGS = (
     ("learning_rate", float, 3e-3, 1e-3, "certified: Adam step size on the weights"),
     ("settings_learning_rate", float, 0.03, None, "certified: Adam step size on log eps1, "
                                                   "log eps2 and log delta_rho"),
-    ("patience", int, 0, None, "certified: after this many steps without a new best area, "
-                               "go back to the best step's parameters, restart Adam and halve "
-                               "the step sizes (0: never)"),
+    ("patience", int, 0, None, "certified: after this many steps without a new best "
+                               "(the largest ellipse within the MSE budget; without a budget, "
+                               "the least loss), go back to the best step's parameters, "
+                               "restart Adam and halve the step sizes (0: never)"),
     ("search_delta_rho", _flag, True, None, "certified: start from the delta_rho of the "
                                             "largest certificate in [0.01, 2] (true/false)"),
     ("term", str, "logdet", None, "certified: logdet (area) or trace"),

@@ -40,7 +40,9 @@ tangent's weight return to the best step's, Adam restarts and the learning rate 
 ``retry_shrink``. The best step's solve is then repeated with its own ``P_1`` feasible, so the
 run resumes from the best area instead of sliding on from where Adam's momentum took it (at
 phi 2 the area peaked and then fell for 60 steps with the MSE pinned at its budget: README,
-"Backtracking"). A training-time value is never a certificate: the caller
+"Why the projection's area fell"). There is nothing to return to before the first best step,
+so no backtrack happens before it. The MSE budget's weight ``w_k`` is not returned: it is the
+budget's dual variable, which keeps its ascent across a backtrack. A training-time value is never a certificate: the caller
 certifies the final weights from scratch (:func:`jaxverify.certificates.certify_event_triggered`).
 """
 
@@ -168,9 +170,10 @@ class CertifiedSettings:
             first-layer neuron, trained each, from the shared start).
         retry_shrink: learning-rate factor after an SDP failure, and after a backtrack.
         max_retries: consecutive failures before giving up.
-        patience: backtrack after this many steps without a new best (0: never). A backtrack
-            returns the parameters and the tangent's weight to the best step's, restarts Adam
-            and multiplies the learning rate by ``retry_shrink`` (module docstring).
+        patience: backtrack after this many steps without a new best (:func:`score`; 0: never).
+            A backtrack returns the parameters and the tangent's weight to the best step's,
+            restarts Adam and multiplies the learning rate by ``retry_shrink`` (module
+            docstring); none happens before the first best step.
     """
 
     steps: int = 40
@@ -342,6 +345,7 @@ def _project_onto_budget(old: dict, new: dict, value: float, grads: list, budget
                             for g, n, o in zip(grads, new["weights"], old["weights"]))
     shift = max(0.0, (predicted - budget) / norm2) if norm2 > 0.0 else 0.0
     trial = moved([w - shift * d for w, d in zip(new["weights"], directions)])
+    # mse_projection: c, in the units of M (with Adam's metric, not those of the Euclidean c)
     how = {"mse_projection": shift, "mse_restorations": 0, "mse_step": 1.0}
     while True:  # at most `restorations` Newton steps; `m` is the MSE at `trial` after it
         m, g = mse_grad(trial)
@@ -478,7 +482,7 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     t2 = time.perf_counter()  # t1 .. t2: the dual gradient (and phase 1 when needed)
     if sens is None:  # no point at all: back to the last certified parameters, smaller steps
         failures = state.failures + 1
-        record.update(phase="failed", area=None, message=result.message,
+        record.update(phase="failed", area=None, message=result.message, best=False,
                       lr_scale=state.lr_scale * settings.retry_shrink)
         if failures > settings.max_retries:
             raise SolverError(f"the SDP failed {failures} times in a row during certified "
@@ -534,7 +538,8 @@ def _step(state: TrainState, build, grad_objective, grad_phase1, mse_grad, optim
     if record["best"]:
         new = new._replace(best_score=value, best=state.theta, best_p1_weight=next_weight,
                            since_best=0)
-    elif settings.patience and new.since_best >= settings.patience:
+    elif settings.patience and new.since_best >= settings.patience \
+            and state.best_score > -math.inf:  # nothing to go back to before a best step
         new = _backtrack(new, optimizer, settings)
         record.update(backtrack=True, next_lr_scale=new.lr_scale)
     return new, record

@@ -189,3 +189,19 @@ def test_the_preconditioned_projection_stops_where_the_step_is_the_budgets_norma
                                          float(value), mse_grad)
         moved = float(jnp.abs(drifts["weights"][0] - old["weights"][0]).max())
         assert moved > 1e-3 and float(mse_grad(drifts)[0]) <= float(value)
+
+
+def test_patience_waits_for_a_first_best_step():
+    """Where no step certifies (delta_rho 1: the local sectors have no certificate, every
+    step is phase 1's), there is no best step to return to: patience 1 does not backtrack, the
+    count of steps without a best goes on and the step size stays."""
+    cert = dataclasses.replace(CERT, delta_rho=1.0)
+    settings = CertifiedSettings(steps=2, lam=0.05, learning_rate=1e-2, train_delta_rho=False,
+                                 patience=1)
+    net, mse = _setup()
+    seen = []
+    certified_training(net, mse, cert, settings, on_step=lambda s, r: seen.append((s, r)))
+    assert [r["phase"] for _, r in seen] == ["phase1", "phase1"]
+    assert not any(r["best"] or r.get("backtrack") for _, r in seen)
+    assert [s.since_best for s, _ in seen] == [1, 2]
+    assert all(s.lr_scale == 1.0 and s.best_score == -np.inf for s, _ in seen)

@@ -119,3 +119,26 @@ def test_one_sparse_product_interpolates_as_map_coordinates():
         np.testing.assert_allclose(level, scipy.ndimage.map_coordinates(V, c, order=1,
                                                                         mode="nearest"),
                                    rtol=0, atol=1e-12)
+
+
+def test_sparse_interpolation_on_the_grid_faces_and_corners():
+    """Steps on the last index of either axis, and on the four corners, take the face's
+    values as map_coordinates does (the cell index is clamped to the last cell, weight 1 on
+    its far side)."""
+    import scipy.ndimage
+
+    from jaxverify.validation.viability import interpolation
+
+    n0, n1 = 6, 9  # one step per grid point: the faces' and corners' first, then random ones
+    rng = np.random.default_rng(1)
+    c0 = np.concatenate([[0.0, n0 - 1, 0.0, n0 - 1, n0 - 1, 2.5, n0 - 1.5, 3.0],
+                         rng.uniform(0, n0 - 1, n0 * n1 - 8)])
+    c1 = np.concatenate([[0.0, n1 - 1, n1 - 1, 0.0, 4.25, n1 - 1, n1 - 1.0, 7.75],
+                         rng.uniform(0, n1 - 1, n0 * n1 - 8)])
+    V = rng.normal(size=(n0, n1))
+    got = interpolation([(c0, c1)], V.shape) @ V.ravel()
+    np.testing.assert_allclose(got, scipy.ndimage.map_coordinates(V, np.stack([c0, c1]),
+                                                                  order=1, mode="nearest"),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[:4], [V[0, 0], V[-1, -1], V[0, -1], V[-1, 0]], rtol=0,
+                               atol=1e-12)
