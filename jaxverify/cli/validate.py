@@ -99,7 +99,9 @@ def add_parser(sub) -> None:
                         "grid fitted to it, the states from which some input within the "
                         "network's u_max keeps the IQC's range for ever. No certificate of any "
                         "controller covers more; a certified state outside it fails the "
-                        "validation (0: off, the default; 201 took 5-6 s on the pendulum at phi 2)")
+                        "validation (0: off, the default; 201 took 5-6 s on the pendulum at phi 2; "
+                        "its interpolation operator holds 48 bytes per grid point and input "
+                        "level: 2.9 GB at 2001 with the 15 levels)")
     p.add_argument("--falsify", action="store_true", help="also run the gradient falsifier")
     p.add_argument("--diagnose", action="store_true",
                    help="event-triggered (Theorem 1) certificates: trace the proof along up to 8 "

@@ -204,7 +204,9 @@ def viability_kernel(plant: Plant, u_max: float, axes, *, grow_rounds: int = 0,
         grow_rounds: while the kernel reaches a face of the box that the premise does not
             bound, that face moves out to twice its distance from the origin (the grid keeps
             its number of points), at most this many times.
-        inputs: levels per input in ``[-u_max, u_max]`` (at least 2: both extremes).
+        inputs: levels per input in ``[-u_max, u_max]`` (at least 2: both extremes). The
+            interpolation operator holds four weights (float64) and columns (int32) per grid
+            point and level: 48 bytes each, 2.9 GB at 2001 x 2001 with 15 levels.
         max_iterations: the most value iterations on each grid.
         progress: a progress line per iteration (:mod:`jaxverify._progress`).
 
