@@ -321,7 +321,8 @@ def _check(cfg: dict) -> None:
                                        f"{cfg['activation']!r}")
     for flag, lo in (("samples", 1), ("epochs", 0), ("batch_size", 1),
                      ("falsify_starts", 1), ("falsify_iterations", 0),
-                     ("steps", 1), ("patience", 0), ("validate_samples", 1), ("validate_steps", 1), ("grid", 0)):
+                     ("steps", 1), ("patience", 0), ("validate_samples", 1),
+                     ("validate_steps", 1), ("grid", 0)):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=lo, integer=True)
     for flag in ("horizon", "vartheta_min", "vartheta_max"):
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=1, hi=MAX_INTERVAL,

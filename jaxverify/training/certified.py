@@ -42,8 +42,9 @@ run resumes from the best area instead of sliding on from where Adam's momentum 
 phi 2 the area peaked and then fell for 60 steps with the MSE pinned at its budget: README,
 "Why the projection's area fell"). There is nothing to return to before the first best step,
 so no backtrack happens before it. The MSE budget's weight ``w_k`` is not returned: it is the
-budget's dual variable, which keeps its ascent across a backtrack. A training-time value is never a certificate: the caller
-certifies the final weights from scratch (:func:`jaxverify.certificates.certify_event_triggered`).
+budget's dual variable, which keeps its ascent across a backtrack. A training-time value is
+never a certificate: the caller certifies the final weights from scratch
+(:func:`jaxverify.certificates.certify_event_triggered`).
 """
 
 from __future__ import annotations

@@ -127,8 +127,9 @@ def interpolation(coords, shape) -> scipy.sparse.csr_array:
     """The bilinear interpolation at every level's steps as one sparse matrix: row
     ``l * N + k`` holds the four weights of the grid values around the step of point ``k``
     under level ``l`` (``coords``: per level, the steps' fractional grid indices, within the
-    grid), so that one product interpolates ``V`` at all of them (as
-    ``scipy.ndimage.map_coordinates(V, c, order=1)`` does level by level, 3-4x slower)."""
+    grid, one step per grid point as :func:`grid_steps` gives them), so that one product
+    interpolates ``V`` at all of them (as ``scipy.ndimage.map_coordinates(V, c, order=1)``
+    does level by level, 3-4x slower)."""
     size = shape[0] * shape[1]
     columns, weights = [], []
     for c0, c1 in coords:
