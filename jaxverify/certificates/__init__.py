@@ -9,7 +9,9 @@ from jaxverify.certificates.check import CheckReport, check_certificate, rebuild
 from jaxverify.certificates.event_triggered import build_event_triggered, certify_event_triggered
 from jaxverify.certificates.objectives import logdet_mm, minimise_weighted_trace, solve_problem
 from jaxverify.certificates.problem import Problem
-from jaxverify.certificates.result import Certificate, Ellipsoid, certificate_summary
+from jaxverify.certificates.result import (
+    Certificate, Ellipsoid, binding_constraints, binding_text, certificate_summary, lmi_group,
+)
 from jaxverify.certificates.schemes import (
     CERTIFY, SCHEMES, filter_profile, loop_from_settings, scheme_of, trigger_from_certificate,
 )
@@ -24,7 +26,8 @@ from jaxverify.sdp import LMI, SolveResult, SolverOptions, Status, VariableSpec,
 __all__ = [
     "CheckReport", "check_certificate", "rebuild_problem",
     "build_event_triggered", "certify_event_triggered", "logdet_mm", "minimise_weighted_trace",
-    "solve_problem", "Problem", "Certificate", "Ellipsoid", "certificate_summary", "CERTIFY",
+    "solve_problem", "Problem", "Certificate", "Ellipsoid", "binding_constraints", "binding_text",
+    "certificate_summary", "lmi_group", "CERTIFY",
     "SCHEMES", "filter_profile", "loop_from_settings", "scheme_of", "trigger_from_certificate",
     "RadiiRefinement", "RoASearch", "largest_certified_roa", "refine_region_radii",
     "region_radii_from_ellipsoid", "build_self_triggered", "certify_self_triggered",

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -229,16 +230,22 @@ class Certificate:
 
         When ``ellipsoid`` is None, the result is verified, and ``P`` and ``settings["n"]``
         exist, the ellipsoid is ``{x : x^T P1 x <= 1}`` with ``P1`` the upper-left block of P.
+        With the solver's duals (and not a back-off's feasibility point),
+        ``solver["dual_trace"]`` holds ``trace`` of each LMI's multiplier: how fast the
+        objective would fall were that LMI relaxed by ``t I`` (:func:`binding_constraints`).
         """
         if ellipsoid is None and result.status is Status.VERIFIED:
             if "P" in result.variables and "n" in settings:
                 ellipsoid = Ellipsoid.from_P(result.variables["P"], int(settings["n"]))
         message = result.message if not result.hint else f"{result.message} Hint: {result.hint}"
+        solver = dict(result.solver)
+        if result.duals and "backoff" not in solver:  # a back-off's duals are a feasibility's
+            solver["dual_trace"] = {name: float(np.trace(X)) for name, X in result.duals.items()}
         return cls(
             scheme=scheme, profile=profile, status=result.status,
             unsound_reasons=tuple(unsound_reasons), variables=result.variables,
             lmi_max_eig=result.lmi_max_eig, variable_margins=result.variable_margins,
-            ellipsoid=ellipsoid, solver=result.solver, timings=result.timings,
+            ellipsoid=ellipsoid, solver=solver, timings=result.timings,
             settings=settings, objective=result.objective, message=message,
             claim={} if claim is None or result.status is not Status.VERIFIED else claim,
         )
@@ -340,3 +347,42 @@ def certificate_summary(cert: Certificate) -> dict[str, Any]:
         "build_s": cert.timings.get("build_s"), "solve_s": cert.timings.get("solve_s"),
         "check_s": cert.timings.get("check_s"), "iterations": cert.solver.get("iterations"),
     }
+
+
+BINDING_SHARE = 0.01
+""":func:`binding_constraints` names the families of LMIs with at least this share."""
+
+
+def lmi_group(name: str) -> str:
+    """The family of an LMI's name: ``region_12`` -> ``region``, ``ma1_i2[vartheta=5]`` ->
+    ``ma1[vartheta=5]``, ``range[step=3]`` -> ``range``; ``gs_upper[0]`` as it is."""
+    name = re.sub(r"\[step=\d+\]", "", name)
+    return re.sub(r"_i?\d+(?=\[|$)", "", name)
+
+
+def binding_constraints(cert: Certificate, min_share: float = BINDING_SHARE
+                        ) -> list[tuple[str, float]]:
+    """The LMI families that limit ``cert``'s objective, largest first, each with its share of
+    ``sum_i trace(Lambda_i)`` (``solver["dual_trace"]``). By complementary slackness a family
+    with a share holds with equality at the solution. ``trace(Lambda_i)`` is the objective's
+    rate of decrease were LMI ``i`` relaxed by ``t I`` (with ``logdet``, at the last tangent
+    ``trace(P_1^-1 P_1)``, that of ``log det P_1``), in that LMI's own scaling: the shares say
+    which constraints bind, and only roughly by how much. Empty without duals (a cvxpy solver
+    that gave none, a back-off's point, a file written before the field existed)."""
+    traces = cert.solver.get("dual_trace") or {}
+    groups: dict[str, float] = {}
+    for name, value in traces.items():
+        groups[lmi_group(name)] = groups.get(lmi_group(name), 0.0) + max(0.0, float(value))
+    total = sum(groups.values())
+    if not total > 0:
+        return []
+    return sorted(((g, v / total) for g, v in groups.items() if v / total >= min_share),
+                  key=lambda item: -item[1])
+
+
+def binding_text(cert: Certificate) -> str | None:
+    """:func:`binding_constraints` as a phrase (``ma1[vartheta=5] 35 %, region 26 %``), or
+    None without duals."""
+    rows = binding_constraints(cert)
+    return ", ".join(f"{g} {100 * share:.0f} %" for g, share in rows) if rows else None
+

@@ -239,6 +239,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     import jax
     import jax.numpy as jnp
 
+    from jaxverify.certificates import binding_text
     from jaxverify.cli.validate import kernel_failures
     from jaxverify.plots import plot_pareto, plot_training, plot_validation, save_figure
     from jaxverify.training import (
@@ -293,10 +294,13 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
         got = _kept_certificate(out / name, network) if kept else None
         again = got is not None
         if not again:
-            got = certify(network, setting, weights_path=path)
+            got = certify(network, setting, weights_path=path,
+                          saturation_rounds=cfg["saturation_rounds"])
             write_json_atomic(out / name, got.to_json_dict())
+        binding = binding_text(got)
         print(f"{what}: {got.status.value}, area "
               f"{None if got.ellipsoid is None else round(got.ellipsoid.area, 4)}"
+              + ("" if binding is None else f"; binding: {binding}")
               + (" (kept from the interrupted run, checked again)" if again else ""))
         stop.check()
         return got, again
@@ -370,6 +374,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
         print(f"trigger sweep: {len(finished)} points kept from the interrupted run")
     points = pareto_sweep(net, trained, eps_scales=cfg["pareto_eps_scales"],
                           xi_ratios=cfg["pareto_xi_ratios"], key=key,
+                          saturation_rounds=cfg["saturation_rounds"],
                           weights_path=out / "weights", on_point=keep,
                           progress=lambda done, total: stop.check(), executor=executor,
                           kept=[point for point, _ in finished])

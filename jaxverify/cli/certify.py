@@ -353,7 +353,7 @@ def _run(args, sink: JsonLinesSink | None) -> int:
 
     import jax
 
-    from jaxverify.certificates import CERTIFY, certificate_summary
+    from jaxverify.certificates import CERTIFY, binding_text, certificate_summary
     from jaxverify.certificates.schemes import DEFAULT_EPS
     from jaxverify.sdp import SolverOptions
     from jaxverify.sdp.solve import CLARABEL_TOLERANCES
@@ -440,6 +440,8 @@ def _run(args, sink: JsonLinesSink | None) -> int:
             cert = certify({})
             rows = [("", certificate_summary(cert))]
     _print_table(rows)
+    if binding_text(cert) is not None:
+        print(f"binding: {binding_text(cert)} (each LMI family's share of the duals)")
     if cert.message:
         print(f"message: {cert.message}")
     for reason in cert.unsound_reasons:

@@ -161,6 +161,10 @@ SETTINGS = (
     ("grid", int, 101, 31, "final: empirical RoA grid per axis (0: none)"),
     ("falsify_starts", int, 256, 32, "final: the falsifier's gradient starts"),
     ("falsify_iterations", int, 200, 20, "final: the falsifier's iterations"),
+    ("saturation_rounds", int, 8, None, "final: --saturation generalized: the most solves "
+                                        "of each certificate from scratch (rounds of the "
+                                        "convex-concave procedure, in [1, 50]; it stops "
+                                        "earlier once one gains less than 0.1 %)"),
     ("kernel", int, 201, 101, "final: grid points per axis of the plant's viability kernel, "
                               "the most any certificate can cover (0: none; two states)"),
     ("pareto_eps_scales", _floats, (1.0, 10.0, 30.0), (1.0, 30.0),
@@ -307,6 +311,9 @@ CHOICES = {"expert": ("mpc", "lqr"), "region_radii": ("shared", "per-neuron"),
 """The values each of these settings takes: the library's (``REGION_RADII``, ``BOUNDS_METHODS``,
 ``SATURATIONS``, ``MSE_CONSTRAINTS``, ``TERMS``), repeated so that ``--help`` and the checks
 load no JAX (tests/training check that they agree)."""
+SATURATION_MAX_ROUNDS = 50
+"""The library's ``saturation.MAX_ROUNDS`` (the most ``--saturation-rounds``), repeated as
+``CHOICES`` are, and checked by the same test."""
 
 
 def _check(cfg: dict) -> None:
@@ -328,6 +335,8 @@ def _check(cfg: dict) -> None:
         check_number("--" + flag.replace("_", "-"), cfg[flag], lo=1, hi=MAX_INTERVAL,
                      integer=True)
     check_number("--seed", cfg["seed"], lo=0, hi=MAX_SEED, integer=True)
+    check_number("--saturation-rounds", cfg["saturation_rounds"], lo=1,
+                 hi=SATURATION_MAX_ROUNDS, integer=True)
     if cfg["kernel"]:
         check_number("--kernel", cfg["kernel"], lo=KERNEL_MIN_POINTS, hi=MAX_GRID, integer=True,
                      note=" (or 0: no kernel)")
@@ -631,7 +640,8 @@ def _mse_function(cfg: dict, ds):
 
 
 _FINAL_KEYS = ("validate_samples", "validate_steps", "grid", "falsify_starts",
-               "falsify_iterations", "kernel", "pareto_eps_scales", "pareto_xi_ratios")
+               "falsify_iterations", "saturation_rounds", "kernel", "pareto_eps_scales",
+               "pareto_xi_ratios")
 _TRAINING_KEYS = tuple(n for n in _NAMES if n not in _FINAL_KEYS)
 _BEFORE_THE_SETTING = {"mse_constraint": "dual", "patience": 0}
 """What a checkpoint written before a setting existed did, for ``--resume`` to compare with:

@@ -22,6 +22,7 @@ import numpy as np
 
 from jaxverify.certificates.event_triggered import certify_event_triggered
 from jaxverify.certificates.result import Certificate
+from jaxverify.certificates.saturation import ROUNDS as SAT_ROUNDS
 from jaxverify.certificates.schemes import loop_from_settings, trigger_from_certificate
 from jaxverify.certificates.search import RoASearch, largest_certified_roa
 from jaxverify.errors import SettingError
@@ -37,17 +38,21 @@ TRANSMISSION_STEPS = 2000
 
 
 def certify(net: Network, cert: CertificateSettings, *, objective: str = "logdet",
-            options: SolverOptions | None = None, weights_path=None) -> Certificate:
+            options: SolverOptions | None = None, weights_path=None,
+            saturation_rounds: int = SAT_ROUNDS) -> Certificate:
     """The sound event-triggered certificate of ``net`` from scratch (nothing carried over from
     training): Theorem 1 with ``cert``'s settings, float64-checked as every certificate;
-    ``weights_path`` is recorded for ``jaxverify validate`` / ``check``."""
+    ``weights_path`` is recorded for ``jaxverify validate`` / ``check``. With the generalized
+    saturation, ``saturation_rounds`` is the most solves of its convex-concave rounds
+    (:func:`~jaxverify.certificates.saturation.solve_rounds`), which start anew from
+    ``B0_START``: training's linearisation point is not carried over."""
     with jax.enable_x64(True):
         return certify_event_triggered(
             cert.loop(), net, delta_rho=cert.delta_rho, vartheta_min=cert.vartheta_min,
             vartheta_max=cert.vartheta_max, eps1=cert.eps1, eps2=cert.eps2, mu=cert.mu,
             g=cert.g, profile="sound", objective=objective, options=options,
             xi_ratio=cert.xi_ratio, bounds=cert.bounds, saturation=cert.saturation,
-            weights_path=weights_path)
+            weights_path=weights_path, saturation_rounds=saturation_rounds)
 
 
 def search_delta_rho(net: Network, cert: CertificateSettings, *, lo: float = 0.01,
@@ -120,12 +125,13 @@ def _member_setting(cert: CertificateSettings, scale: float,
 
 
 def _sweep_member(net: Network, cert: CertificateSettings, options, states: int, key,
-                  objective: str, weights_path, member: tuple[int, float, float | None]
-                  ) -> ParetoPoint:
+                  objective: str, weights_path, saturation_rounds: int,
+                  member: tuple[int, float, float | None]) -> ParetoPoint:
     """Member ``(i, eps scale, xi_ratio)`` of :func:`pareto_sweep`, wherever it runs."""
     i, scale, ratio = member
     setting = _member_setting(cert, scale, ratio)
-    c = certify(net, setting, objective=objective, options=options, weights_path=weights_path)
+    c = certify(net, setting, objective=objective, options=options, weights_path=weights_path,
+                saturation_rounds=saturation_rounds)
     if not c.verified:
         return ParetoPoint(setting.eps1, setting.eps2, ratio, c.status.value, None, None, None)
     t = transmissions(c, net, key=jax.random.fold_in(key, i), states=states)
@@ -136,12 +142,13 @@ def _sweep_member(net: Network, cert: CertificateSettings, options, states: int,
 def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequence[float],
                  xi_ratios: Sequence[float | None], key, states: int = 64,
                  objective: str = "logdet", options: SolverOptions | None = None,
-                 weights_path=None, progress: Callable[[int, int], None] | None = None,
+                 weights_path=None, saturation_rounds: int = SAT_ROUNDS,
+                 progress: Callable[[int, int], None] | None = None,
                  on_point: Callable[[ParetoPoint], None] | None = None,
                  executor=None, kept: Sequence[ParetoPoint] = ()) -> list[ParetoPoint]:
     """Every ``(eps scale, xi_ratio)``: ``eps1, eps2`` of ``cert`` times the scale (capped at
     1), certified from scratch for ``objective`` (that of the final certificate, :func:`certify`;
-    ``weights_path`` recorded in each) and simulated (:func:`transmissions`, member ``i``'s
+    ``weights_path`` recorded in each; ``saturation_rounds`` as there) and simulated (:func:`transmissions`, member ``i``'s
     states from ``fold_in(key, i)``). ``executor``: where the members run
     (:mod:`jaxverify.executor`; None: here, one after the other); the points come back in the
     sweep's order, the same whatever the executor; ``on_point(point)``, then ``progress(done,
@@ -158,7 +165,7 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
         return have.get((setting.eps1, setting.eps2, setting.xi_ratio))
 
     task = functools.partial(_sweep_member, net, cert, options, states, key, objective,
-                             weights_path)
+                             weights_path, saturation_rounds)
     found = [kept_point(m) for m in members]
     todo = [m for m, point in zip(members, found) if point is None]
     computed = iter((LocalExecutor() if executor is None else executor).map(task, todo)

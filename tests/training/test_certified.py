@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from jaxverify import forward, network_from_weights
+from jaxverify.certificates.saturation import B0_START
 from jaxverify.errors import SettingError, SolverError
 from jaxverify.sdp import SolverOptions
 from jaxverify.training import (
-    CertificateSettings, CertifiedSettings, certified_training, score, trained_settings,
+    CertificateSettings, CertifiedSettings, certified_training, certify, pareto_sweep,
+    score, trained_settings,
 )
 from tests.helpers import lqr_weights
 
@@ -112,6 +114,27 @@ def test_generalized_saturation_carries_its_linearisation_point():
     assert records[-1]["area"] > records[0]["area"]
     with pytest.raises(SettingError, match="saturation"):
         CertificateSettings(saturation="loose")
+
+
+def test_a_certificate_from_scratch_takes_at_most_its_saturation_rounds():
+    """training.certify with the generalized saturation: the rounds' linearisation points start
+    anew at B0_START (nothing from training) and number at most ``saturation_rounds``, in the
+    certificate and in the trigger sweep's."""
+    cert = dataclasses.replace(CERT, delta_rho=1.0, saturation="generalized")
+    net, _ = _setup()
+    area = {}
+    for rounds in (1, 3):
+        c = certify(net, cert, saturation_rounds=rounds)
+        assert c.verified
+        b0s = {tuple(np.atleast_1d(h["b0"])) for h in c.solver["saturation_rounds"]}
+        assert len(b0s) <= rounds and (B0_START,) in b0s
+        area[rounds] = c.ellipsoid.area
+    assert len(b0s) > 1  # the rounds moved b0: the bound above is the one that binds
+    with pytest.raises(SettingError, match="saturation_rounds"):
+        certify(net, cert, saturation_rounds=0)
+    point, = pareto_sweep(net, cert, eps_scales=(1.0,), xi_ratios=(cert.xi_ratio,),
+                          key=jax.random.key(0), states=4, saturation_rounds=1)
+    assert point.area == pytest.approx(area[1], rel=1e-9)  # the sweep's certificates take it
 
 
 def test_projection_holds_the_mse_budget_at_every_step():

@@ -81,10 +81,11 @@ def test_quick_training_grows_the_certified_area(quick_run, capsys):
         assert (out / name).exists(), name
     code, text, _ = run_cli(capsys, "check", str(out / "certificate.json"))
     assert code == 0, text
+    final = json.loads((out / "certificate.json").read_text())
+    assert set(final["solver"]["dual_trace"]) == set(final["lmi_max_eig"])  # one per LMI
     # the sweep certifies with the final certificate's objective: its point at the trained
     # trigger is the final certificate; each point's certificate is kept and re-checks
     points = json.loads((out / "pareto.json").read_text())["points"]
-    final = json.loads((out / "certificate.json").read_text())
     same = [p for p in points if p["eps1"] == summary["trained"]["eps1"]
             and p["xi_ratio"] == final["settings"]["xi_ratio"]]
     assert len(same) == 1 and same[0]["area"] == pytest.approx(trained["area"], rel=1e-9)
@@ -198,6 +199,30 @@ def test_a_final_certificate_computed_anew_is_validated_anew(quick_run, tmp_path
             == json.loads((done / "certificate.json").read_text())["P"])
 
 
+def test_the_final_stage_certifies_with_its_saturation_rounds(quick_run, tmp_path,
+                                                              monkeypatch, capsys):
+    import jaxverify.training
+
+    _, done = quick_run
+    out = tmp_path / "run"
+    shutil.copytree(done, out)
+    real, rounds = jaxverify.training.certify, []
+
+    def recorded(*args, **kw):
+        rounds.append(kw.get("saturation_rounds"))
+        if len(rounds) == 2:  # the imitation-only certificate: enough seen
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(jaxverify.training, "certify", recorded)
+    code, text, err = run_cli(capsys, "train", "--quick", "--out", str(out), "--stage", "final",
+                              "--resume", "--saturation-rounds", "3")
+    assert code == 130 and "Traceback" not in err
+    assert rounds == [3, 3]
+    line, = [t for t in text.splitlines() if t.startswith("final certificate (from scratch)")]
+    assert "; binding: " in line  # what limits it, from the duals (certify's line)
+
+
 def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_path,
                                                               monkeypatch, capsys):
     import jaxverify.training
@@ -222,6 +247,8 @@ def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_pat
     (["--widths", "8,0"], None, "--widths"),
     (["--eps1", "2"], None, "--eps1"),
     (["--kernel", "5"], None, "--kernel"),
+    (["--saturation-rounds", "0"], None, "--saturation-rounds"),
+    ([], "saturation_rounds = 51\n", "--saturation-rounds"),
     (["--stage", "final"], None, "--stage"),
     (["--stage", "certified", "--resume"], None, "--resume"),
     (["--stage", "expert", "--resume"], None, "--resume"),
@@ -386,6 +413,7 @@ def test_the_clis_choices_are_the_librarys():
     """``train``'s checks name the values the library takes (the CLI keeps its own copy so
     that ``--help`` loads no JAX): a value added to one and not the other fails here."""
     from jaxverify.bounds import BOUNDS_METHODS
+    from jaxverify.certificates import saturation
 
     assert set(train_cli.CHOICES) == {"expert", "region_radii", "bounds", "saturation",
                                       "mse_constraint", "term"}
@@ -394,6 +422,9 @@ def test_the_clis_choices_are_the_librarys():
     assert set(train_cli.CHOICES["saturation"]) == set(certified_module.SATURATIONS)
     assert set(train_cli.CHOICES["mse_constraint"]) == set(certified_module.MSE_CONSTRAINTS)
     assert set(train_cli.CHOICES["term"]) == set(certified_module.TERMS)
+    defaults = {name: default for name, _, default, *_ in train_cli.SETTINGS}
+    assert defaults["saturation_rounds"] == saturation.ROUNDS
+    assert train_cli.SATURATION_MAX_ROUNDS == saturation.MAX_ROUNDS
 
 
 def test_the_kernel_is_left_out_where_it_does_not_apply(capsys):
