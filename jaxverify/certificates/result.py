@@ -355,8 +355,9 @@ BINDING_SHARE = 0.01
 
 def lmi_group(name: str) -> str:
     """The family of an LMI's name: ``region_12`` -> ``region``, ``ma1_i2[vartheta=5]`` ->
-    ``ma1[vartheta=5]``, ``range[step=3]`` -> ``range``; ``gs_upper[0]`` as it is."""
-    name = re.sub(r"\[step=\d+\]", "", name)
+    ``ma1[vartheta=5]``, ``range_2[step=3]`` -> ``range``, ``gs_upper[0]`` (input channel 0)
+    -> ``gs_upper``."""
+    name = re.sub(r"\[(step=)?\d+\]", "", name)
     return re.sub(r"_i?\d+(?=\[|$)", "", name)
 
 
@@ -367,12 +368,22 @@ def binding_constraints(cert: Certificate, min_share: float = BINDING_SHARE
     with a share holds with equality at the solution. ``trace(Lambda_i)`` is the objective's
     rate of decrease were LMI ``i`` relaxed by ``t I`` (with ``logdet``, at the last tangent
     ``trace(P_1^-1 P_1)``, that of ``log det P_1``), in that LMI's own scaling: the shares say
-    which constraints bind, and only roughly by how much. Empty without duals (a cvxpy solver
-    that gave none, a back-off's point, a file written before the field existed)."""
-    traces = cert.solver.get("dual_trace") or {}
+    which constraints bind, and only roughly by how much. Families under ``min_share`` are left
+    out. Empty for a certificate that is not verified, and without duals (a solver that gave
+    none, a back-off's point, a file written before the field existed, or a ``dual_trace``
+    that is not a mapping of names to finite numbers)."""
+    traces = cert.solver.get("dual_trace")
+    if not cert.verified or not isinstance(traces, Mapping):
+        return []
+    try:
+        values = {str(name): float(value) for name, value in traces.items()}
+    except (TypeError, ValueError):
+        return []
+    if not all(math.isfinite(v) for v in values.values()):
+        return []
     groups: dict[str, float] = {}
-    for name, value in traces.items():
-        groups[lmi_group(name)] = groups.get(lmi_group(name), 0.0) + max(0.0, float(value))
+    for name, value in values.items():
+        groups[lmi_group(name)] = groups.get(lmi_group(name), 0.0) + max(0.0, value)
     total = sum(groups.values())
     if not total > 0:
         return []
@@ -385,4 +396,3 @@ def binding_text(cert: Certificate) -> str | None:
     None without duals."""
     rows = binding_constraints(cert)
     return ", ".join(f"{g} {100 * share:.0f} %" for g, share in rows) if rows else None
-

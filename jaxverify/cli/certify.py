@@ -440,8 +440,9 @@ def _run(args, sink: JsonLinesSink | None) -> int:
             cert = certify({})
             rows = [("", certificate_summary(cert))]
     _print_table(rows)
-    if binding_text(cert) is not None:
-        print(f"binding: {binding_text(cert)} (each LMI family's share of the duals)")
+    binding = binding_text(cert)
+    if binding is not None:
+        print(f"binding: {binding} (each LMI family's share of the duals)")
     if cert.message:
         print(f"message: {cert.message}")
     for reason in cert.unsound_reasons:

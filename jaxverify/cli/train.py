@@ -91,6 +91,10 @@ def _flag(text) -> bool:
     return value in ("true", "1", "yes")
 
 
+SATURATION_MAX_ROUNDS = 50
+"""The library's ``saturation.MAX_ROUNDS`` (the most ``--saturation-rounds``), repeated as
+``CHOICES`` are, and checked by the same test."""
+
 # name, parser, default, --quick default, help
 SETTINGS = (
     ("system", str, "pendulum", None, "the plant: pendulum, a TOML system file or "
@@ -161,10 +165,12 @@ SETTINGS = (
     ("grid", int, 101, 31, "final: empirical RoA grid per axis (0: none)"),
     ("falsify_starts", int, 256, 32, "final: the falsifier's gradient starts"),
     ("falsify_iterations", int, 200, 20, "final: the falsifier's iterations"),
-    ("saturation_rounds", int, 8, None, "final: --saturation generalized: the most solves "
-                                        "of each certificate from scratch (rounds of the "
-                                        "convex-concave procedure, in [1, 50]; it stops "
-                                        "earlier once one gains less than 0.1 %)"),
+    ("saturation_rounds", int, 8, None, "final: --saturation generalized: the most "
+                                        "linearisation points b0 of (gs3) in each "
+                                        "certificate from scratch (rounds of the "
+                                        "convex-concave procedure, started anew; an integer "
+                                        f"in [1, {SATURATION_MAX_ROUNDS}]; log det's steps "
+                                        "stop once one gains less than 1e-3 of it)"),
     ("kernel", int, 201, 101, "final: grid points per axis of the plant's viability kernel, "
                               "the most any certificate can cover (0: none; two states)"),
     ("pareto_eps_scales", _floats, (1.0, 10.0, 30.0), (1.0, 30.0),
@@ -311,9 +317,6 @@ CHOICES = {"expert": ("mpc", "lqr"), "region_radii": ("shared", "per-neuron"),
 """The values each of these settings takes: the library's (``REGION_RADII``, ``BOUNDS_METHODS``,
 ``SATURATIONS``, ``MSE_CONSTRAINTS``, ``TERMS``), repeated so that ``--help`` and the checks
 load no JAX (tests/training check that they agree)."""
-SATURATION_MAX_ROUNDS = 50
-"""The library's ``saturation.MAX_ROUNDS`` (the most ``--saturation-rounds``), repeated as
-``CHOICES`` are, and checked by the same test."""
 
 
 def _check(cfg: dict) -> None:

@@ -43,9 +43,10 @@ def certify(net: Network, cert: CertificateSettings, *, objective: str = "logdet
     """The sound event-triggered certificate of ``net`` from scratch (nothing carried over from
     training): Theorem 1 with ``cert``'s settings, float64-checked as every certificate;
     ``weights_path`` is recorded for ``jaxverify validate`` / ``check``. With the generalized
-    saturation, ``saturation_rounds`` is the most solves of its convex-concave rounds
-    (:func:`~jaxverify.certificates.saturation.solve_rounds`), which start anew from
-    ``B0_START``: training's linearisation point is not carried over."""
+    saturation, ``saturation_rounds`` is the most linearisation points ``b0`` of (gs3), the
+    convex-concave procedure's rounds (with ``"logdet"`` one sequence with log det's steps:
+    :func:`~jaxverify.certificates.certify_event_triggered`); they start anew at
+    ``B0_START``, never at ``cert.saturation_b0`` (training's point is not carried over)."""
     with jax.enable_x64(True):
         return certify_event_triggered(
             cert.loop(), net, delta_rho=cert.delta_rho, vartheta_min=cert.vartheta_min,
@@ -147,15 +148,16 @@ def pareto_sweep(net: Network, cert: CertificateSettings, *, eps_scales: Sequenc
                  on_point: Callable[[ParetoPoint], None] | None = None,
                  executor=None, kept: Sequence[ParetoPoint] = ()) -> list[ParetoPoint]:
     """Every ``(eps scale, xi_ratio)``: ``eps1, eps2`` of ``cert`` times the scale (capped at
-    1), certified from scratch for ``objective`` (that of the final certificate, :func:`certify`;
-    ``weights_path`` recorded in each; ``saturation_rounds`` as there) and simulated (:func:`transmissions`, member ``i``'s
-    states from ``fold_in(key, i)``). ``executor``: where the members run
-    (:mod:`jaxverify.executor`; None: here, one after the other); the points come back in the
-    sweep's order, the same whatever the executor; ``on_point(point)``, then ``progress(done,
-    total)`` after each (``train`` keeps each point as it comes, so that an interrupted sweep
-    keeps the finished ones). ``kept``: points an interrupted sweep of the same network and
-    settings finished (``train --resume``); a member with their ``eps1, eps2, xi_ratio`` is
-    taken from them, not computed again (nor passed to ``on_point``)."""
+    1), certified from scratch for ``objective`` (that of the final certificate,
+    :func:`certify`; ``weights_path`` recorded in each; ``saturation_rounds`` as there) and
+    simulated (:func:`transmissions`, member ``i``'s states from ``fold_in(key, i)``).
+    ``executor``: where the members run (:mod:`jaxverify.executor`; None: here, one after the
+    other); the points come back in the sweep's order, the same whatever the executor;
+    ``on_point(point)``, then ``progress(done, total)`` after each (``train`` keeps each point
+    as it comes, so that an interrupted sweep keeps the finished ones). ``kept``: points an
+    interrupted sweep of the same network and settings finished (``train --resume``); a member
+    with their ``eps1, eps2, xi_ratio`` is taken from them, not computed again (nor passed to
+    ``on_point``)."""
     members = [(i, s, r) for i, (s, r) in enumerate((s, r) for s in eps_scales
                                                     for r in xi_ratios)]
     have = {(p.eps1, p.eps2, p.xi_ratio): p for p in kept}

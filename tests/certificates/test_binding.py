@@ -12,9 +12,10 @@ import pytest
 
 from jaxverify import network_from_weights, pendulum, save_weights
 from jaxverify.certificates import (
-    LMI, SolverOptions, binding_constraints, binding_text, build_event_triggered, lmi_group,
-    solve_problem,
+    LMI, Certificate, SolveResult, SolverOptions, Status, binding_constraints, binding_text,
+    build_event_triggered, lmi_group, solve_problem,
 )
+from jaxverify.certificates.result import BINDING_SHARE
 from tests.helpers import lqr_weights, run_cli
 
 RELAX = 1e-3
@@ -57,8 +58,8 @@ def _relaxed(problem, name: str, t: float):
 
 @pytest.mark.parametrize("name, group", [
     ("region_12", "region"), ("ma1_i2[vartheta=5]", "ma1[vartheta=5]"), ("range", "range"),
-    ("range[step=3]", "range"), ("range_2[step=3]", "range"), ("gs_upper[0]", "gs_upper[0]"),
-    ("xi_ratio", "xi_ratio"),
+    ("range[step=3]", "range"), ("range_2[step=3]", "range"), ("gs_upper[0]", "gs_upper"),
+    ("gs_lower", "gs_lower"), ("xi_ratio", "xi_ratio"),
 ])
 def test_lmi_families(name, group):
     assert lmi_group(name) == group
@@ -69,12 +70,36 @@ def test_every_lmi_has_a_dual_trace_and_the_shares_add_up(problem, cert):
     traces = cert.solver["dual_trace"]
     assert set(traces) == {lmi.name for lmi in problem.lmis}
     assert min(traces.values()) > -1e-9  # traces of PSD multipliers
+    every = binding_constraints(cert, min_share=0.0)
+    assert {g for g, _ in every} == {lmi_group(lmi.name) for lmi in problem.lmis}
+    assert sum(s for _, s in every) == pytest.approx(1.0, rel=1e-12)
     shares = binding_constraints(cert)
-    assert shares and all(a[1] >= b[1] for a, b in zip(shares, shares[1:]))
-    families = {lmi_group(lmi.name) for lmi in problem.lmis}
-    assert sum(s for _, s in shares) > 1 - 0.01 * len(families)
+    assert shares == [(g, s) for g, s in every if s >= BINDING_SHARE]
+    assert all(a[1] >= b[1] for a, b in zip(shares, shares[1:]))
     assert binding_text(cert).startswith(f"{shares[0][0]} ")
-    assert binding_constraints(dataclasses.replace(cert, solver={})) == []
+
+
+@pytest.mark.parametrize("solver", [
+    {}, {"dual_trace": None}, {"dual_trace": [1.0, 2.0]}, {"dual_trace": {"ma1": "x"}},
+    {"dual_trace": {"ma1": float("inf")}},
+])
+def test_no_or_malformed_duals_give_no_binding_line(cert, solver):
+    """A file written before the field, or edited by hand: no line, no traceback."""
+    other = dataclasses.replace(cert, solver=solver)
+    assert binding_constraints(other) == [] and binding_text(other) is None
+    doc = cert.to_json_dict()
+    del doc["solver"]["dual_trace"]
+    assert binding_text(Certificate.from_json_dict(doc)) is None
+
+
+def test_a_back_off_or_an_unverified_result_records_no_shares(problem, cert):
+    """A back-off's point is a feasibility solve's, whose duals say nothing of the objective."""
+    result = SolveResult(Status.VERIFIED, None, {}, {}, {}, 1.0, {"backoff": [{}]}, {},
+                         duals={"ma1": jnp.eye(2)})
+    assert "dual_trace" not in Certificate.from_solve(
+        result, scheme="event_triggered", profile="sound", settings={}).solver
+    failed = dataclasses.replace(cert, status=Status.CHECK_FAILED, verified=None)
+    assert "dual_trace" in failed.solver and binding_constraints(failed) == []
 
 
 def test_a_share_is_the_rate_at_which_relaxing_moves_the_optimum(problem, cert):
@@ -102,5 +127,4 @@ def test_certify_prints_what_binds_and_records_it(tmp_path, capsys):
     doc = json.loads((tmp_path / "c.json").read_text())
     assert set(doc["solver"]["dual_trace"]) == set(doc["lmi_max_eig"])
     line, = [t for t in text.splitlines() if t.startswith("binding: ")]
-    top = max(doc["solver"]["dual_trace"], key=doc["solver"]["dual_trace"].get)
-    assert line.startswith(f"binding: {lmi_group(top)} ")
+    assert line.startswith(f"binding: {binding_text(Certificate.from_json_dict(doc))} (")

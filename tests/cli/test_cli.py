@@ -224,3 +224,14 @@ def test_certify_phi_is_the_pendulums_iqc_range_and_the_certificate_keeps_it(tmp
         assert code == 0, text
     iqc = [c["settings"]["iqc"] for c in certs.values()]
     assert iqc[0] != iqc[1]  # another slope bound in the off-by-one IQC, not only a label
+
+
+@pytest.mark.parametrize("command", ["simulate", "certify", "validate", "check", "train",
+                                     "reproduce"])
+def test_every_commands_help_renders(command, capsys):
+    """argparse formats each help string with ``%``: a bare ``%`` in one breaks ``--help``
+    (train's --saturation-rounds once did)."""
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.startswith(f"usage: jaxverify {command}")

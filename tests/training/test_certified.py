@@ -120,7 +120,8 @@ def test_a_certificate_from_scratch_takes_at_most_its_saturation_rounds():
     """training.certify with the generalized saturation: the rounds' linearisation points start
     anew at B0_START (nothing from training) and number at most ``saturation_rounds``, in the
     certificate and in the trigger sweep's."""
-    cert = dataclasses.replace(CERT, delta_rho=1.0, saturation="generalized")
+    # a linearisation point from training (as the delta_rho search sets one): never used here
+    cert = dataclasses.replace(CERT, delta_rho=1.0, saturation="generalized", saturation_b0=0.5)
     net, _ = _setup()
     area = {}
     for rounds in (1, 3):
@@ -130,6 +131,7 @@ def test_a_certificate_from_scratch_takes_at_most_its_saturation_rounds():
         assert len(b0s) <= rounds and (B0_START,) in b0s
         area[rounds] = c.ellipsoid.area
     assert len(b0s) > 1  # the rounds moved b0: the bound above is the one that binds
+    assert abs(area[3] - area[1]) > 1e-7 * area[1]  # so the sweep's area below tells them apart
     with pytest.raises(SettingError, match="saturation_rounds"):
         certify(net, cert, saturation_rounds=0)
     point, = pareto_sweep(net, cert, eps_scales=(1.0,), xi_ratios=(cert.xi_ratio,),
