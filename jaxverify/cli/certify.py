@@ -122,9 +122,11 @@ def add_parser(sub) -> None:
                         "linear one it chooses, solved in rounds; larger ellipses at larger "
                         "--delta-rho), or ignore it (recorded as unsound)")
     p.add_argument("--saturation-rounds", type=int, default=SAT_ROUNDS,
-                   help=f"--saturation generalized: the most solves (rounds of the "
-                        f"convex-concave procedure; an integer in [1, {SAT_MAX_ROUNDS}]); it "
-                        f"stops earlier once a round gains less than 0.1 %% of the objective")
+                   help=f"--saturation generalized: the most rounds of the convex-concave "
+                        f"procedure (an integer in [1, {SAT_MAX_ROUNDS}]): solves with "
+                        f"--objective trace, linearisation points b0 of (gs3) among log det's "
+                        f"steps with logdet; it stops earlier once a round gains less than "
+                        f"0.1 %% of the objective")
     p.add_argument("--solver", default="IPM",
                    help="IPM (built in, default) or a cvxpy solver name (CLARABEL, SCS, ...)")
     p.add_argument("--fallback", default="none",
