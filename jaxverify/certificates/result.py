@@ -383,7 +383,8 @@ def binding_constraints(cert: Certificate, min_share: float = BINDING_SHARE
         return []
     groups: dict[str, float] = {}
     for name, value in values.items():
-        groups[lmi_group(name)] = groups.get(lmi_group(name), 0.0) + max(0.0, value)
+        group = lmi_group(name)
+        groups[group] = groups.get(group, 0.0) + max(0.0, value)
     total = sum(groups.values())
     if not total > 0:
         return []

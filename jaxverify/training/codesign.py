@@ -46,7 +46,8 @@ def certify(net: Network, cert: CertificateSettings, *, objective: str = "logdet
     saturation, ``saturation_rounds`` is the most linearisation points ``b0`` of (gs3), the
     convex-concave procedure's rounds (with ``"logdet"`` one sequence with log det's steps:
     :func:`~jaxverify.certificates.certify_event_triggered`); they start anew at
-    ``B0_START``, never at ``cert.saturation_b0`` (training's point is not carried over)."""
+    ``B0_START`` (then the other ``B0_STARTS`` while none verifies), never at
+    ``cert.saturation_b0`` (training's point is not carried over)."""
     with jax.enable_x64(True):
         return certify_event_triggered(
             cert.loop(), net, delta_rho=cert.delta_rho, vartheta_min=cert.vartheta_min,
