@@ -12,6 +12,7 @@ from jaxverify.certificates.problem import Problem
 from jaxverify.certificates.result import (
     Certificate, Ellipsoid, binding_constraints, binding_text, certificate_summary, lmi_group,
 )
+from jaxverify.certificates.saturation import weakest_controller, weakest_controller_text
 from jaxverify.certificates.schemes import (
     CERTIFY, SCHEMES, filter_profile, loop_from_settings, scheme_of, trigger_from_certificate,
 )
@@ -27,7 +28,7 @@ __all__ = [
     "CheckReport", "check_certificate", "rebuild_problem",
     "build_event_triggered", "certify_event_triggered", "logdet_mm", "minimise_weighted_trace",
     "solve_problem", "Problem", "Certificate", "Ellipsoid", "binding_constraints", "binding_text",
-    "certificate_summary", "lmi_group", "CERTIFY",
+    "certificate_summary", "lmi_group", "weakest_controller", "weakest_controller_text", "CERTIFY",
     "SCHEMES", "filter_profile", "loop_from_settings", "scheme_of", "trigger_from_certificate",
     "RadiiRefinement", "RoASearch", "largest_certified_roa", "refine_region_radii",
     "region_radii_from_ellipsoid", "build_self_triggered", "certify_self_triggered",

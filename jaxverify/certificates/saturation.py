@@ -209,6 +209,55 @@ def solve_rounds(solve_at: Callable[[Any], Any], u_max: float, b0: Any = None, *
     return dataclasses.replace(best, solver=solver, timings=summed_timings(certs))
 
 
+def weakest_controller(cert: Any) -> list[dict] | None:
+    """What a verified certificate with the generalized saturation allows the applied input to
+    be, per input channel: ``u = alpha v - G x(k_q)`` with ``alpha = sat_a / tau`` and
+    ``G = sat_G / tau`` of (gs1), and ``premise``, the largest ``|alpha v - G x|`` that (gs3)
+    bounds on the ellipse (CROWN's lines plus ``max c x`` over ``eta^T P eta <= 1``), as a
+    fraction of ``u_max``: at most 1, and near 1 where the premise binds. ``alpha`` near 0 says
+    that the lines do not enter (gs3), the weakest controller being the linear ``-G x``.
+    None for other certificates, or where the file lacks what this needs.
+
+    Returns:
+        One ``{"alpha", "G", "premise"}`` per channel.
+    """
+    st, v = cert.settings, cert.variables
+    if not cert.verified or st.get("saturation_mode") != "generalized":
+        return None
+    try:
+        lines = st["output_lines"]
+        sat_a = np.atleast_1d(np.asarray(v["sat_a"], np.float64))
+        sat_G = np.asarray(v["sat_G"], np.float64).reshape(sat_a.size, -1)
+        tau = np.asarray(v["gamma"], np.float64)[-sat_a.size:]
+        n = sat_G.shape[1]
+        P_inv = np.linalg.inv(np.asarray(v["P"], np.float64))[:n, :n]
+        u_max = float(st["u_max"])
+        out = []
+        for c in range(sat_a.size):
+            reach = []
+            for key, sign in (("upper", 1.0), ("lower", -1.0)):
+                row = sat_a[c] * np.asarray(lines[f"a_{key}"], np.float64)[c] - sat_G[c]
+                off = float(np.asarray(lines[f"b_{key}"], np.float64)[c])
+                reach.append(np.sqrt(max(float(row @ P_inv @ row), 0.0)) + sign * sat_a[c] * off)
+            out.append({"alpha": float(sat_a[c] / tau[c]), "G": (sat_G[c] / tau[c]).tolist(),
+                        "premise": float(max(reach) / (tau[c] * u_max))})
+    except (KeyError, IndexError, TypeError, ValueError, ZeroDivisionError,
+            np.linalg.LinAlgError):
+        return None
+    return out if all(np.isfinite(w["premise"]) for w in out) else None
+
+
+def weakest_controller_text(cert: Any) -> str | None:
+    """:func:`weakest_controller` as a phrase (``u = 2.6e-05 v - [0.771, 0.143] x(k_q), its
+    premise at 99.9 % of u_max on the ellipse``; channels joined by ``; ``), or None."""
+    rows = weakest_controller(cert)
+    if rows is None:
+        return None
+    return "; ".join(f"u = {w['alpha']:.2g} v - [{', '.join(f'{g:.3g}' for g in w['G'])}] "
+                     f"x(k_q), its premise at {100 * w['premise']:.1f} % of u_max on the ellipse"
+                     for w in rows)
+
+
 def summed_timings(certs) -> dict:
     """Build, solve and check seconds and the number of solves, summed over ``certs``."""
     timings = {key: float(sum(c.timings.get(key, 0.0) for c in certs))

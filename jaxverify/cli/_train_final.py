@@ -239,7 +239,7 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
     import jax
     import jax.numpy as jnp
 
-    from jaxverify.certificates import binding_text
+    from jaxverify.certificates import binding_text, weakest_controller_text
     from jaxverify.cli.validate import kernel_failures
     from jaxverify.plots import plot_pareto, plot_training, plot_validation, save_figure
     from jaxverify.training import (
@@ -297,10 +297,11 @@ def _final(cfg: dict, out: Path, cert_settings, settings, network_loader, stop,
             got = certify(network, setting, weights_path=path,
                           saturation_rounds=cfg["saturation_rounds"])
             write_json_atomic(out / name, got.to_json_dict())
-        binding = binding_text(got)
+        binding, weakest = binding_text(got), weakest_controller_text(got)
         print(f"{what}: {got.status.value}, area "
               f"{None if got.ellipsoid is None else round(got.ellipsoid.area, 4)}"
               + ("" if binding is None else f"; binding: {binding}")
+              + ("" if weakest is None else f"; weakest controller (gs1): {weakest}")
               + (" (kept from the interrupted run, checked again)" if again else ""))
         stop.check()
         return got, again

@@ -355,7 +355,9 @@ def _run(args, sink: JsonLinesSink | None) -> int:
 
     import jax
 
-    from jaxverify.certificates import CERTIFY, binding_text, certificate_summary
+    from jaxverify.certificates import (
+        CERTIFY, binding_text, certificate_summary, weakest_controller_text,
+    )
     from jaxverify.certificates.schemes import DEFAULT_EPS
     from jaxverify.sdp import SolverOptions
     from jaxverify.sdp.solve import CLARABEL_TOLERANCES
@@ -445,6 +447,9 @@ def _run(args, sink: JsonLinesSink | None) -> int:
     binding = binding_text(cert)
     if binding is not None:
         print(f"binding: {binding} (each LMI family's share of the duals)")
+    weakest = weakest_controller_text(cert)
+    if weakest is not None:
+        print(f"weakest controller (gs1): {weakest}")
     if cert.message:
         print(f"message: {cert.message}")
     for reason in cert.unsound_reasons:

@@ -16,6 +16,7 @@ from jaxverify import Certificate, check_certificate, network_from_weights, pend
 from jaxverify.activations import saturation
 from jaxverify.certificates import (
     build_event_triggered, certify_event_triggered, certify_self_triggered, certify_time_triggered,
+    weakest_controller, weakest_controller_text,
 )
 from jaxverify.certificates.saturation import (
     check_b0, generalized_sector_term, solve_rounds,
@@ -139,6 +140,57 @@ def test_the_premise_gs2_holds_at_sampled_held_states(certs, net):
     assert np.max(np.abs(v)) > U_MAX  # the saturation is active on the ellipse
     u = np.clip(v, -U_MAX, U_MAX)
     assert np.all(2 * (v - u) * (tau * u - sat_a * v + x @ sat_G) >= -1e-12)
+
+
+def test_the_weakest_controller_bounds_what_the_premise_allows(certs, net):
+    """weakest_controller: alpha and G are sat_a / tau and sat_G / tau, and its premise (a
+    fraction of u_max, at most 1) bounds |alpha v - G x| at sampled states of the ellipse in the
+    region, within 20 % of the largest sampled value (the lines are CROWN's, not exact); the
+    phrase says the same, and a certificate with the local sector has none."""
+    cert = certs["generalized"]
+    (w,) = weakest_controller(cert)
+    var = cert.variables
+    tau = float(np.asarray(var["gamma"])[-1])
+    assert w["alpha"] == pytest.approx(float(var["sat_a"][0]) / tau, rel=1e-12)
+    assert w["G"] == pytest.approx((np.asarray(var["sat_G"])[0] / tau).tolist(), rel=1e-12)
+    assert 0.0 < w["premise"] <= 1.0 + 1e-9
+    P1 = np.asarray(cert.P1)
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(20000, 2))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    x = (rng.uniform(size=(20000, 1)) ** 0.5 * d) @ np.linalg.cholesky(np.linalg.inv(P1)).T
+    x = x[np.all(np.abs(x @ np.asarray(net.weights[0]).T) <= WIDE, axis=1)]
+    v = np.asarray(preactivations(net, jnp.asarray(x))[-1])[:, 0]
+    sampled = np.max(np.abs(w["alpha"] * v - x @ np.asarray(w["G"]))) / U_MAX
+    assert sampled <= w["premise"] * (1 + 1e-9) and sampled >= 0.8 * w["premise"]
+    text = weakest_controller_text(cert)
+    assert text.startswith(f"u = {w['alpha']:.2g} v - [") and f"{100 * w['premise']:.1f} %" in text
+    assert weakest_controller(certs["model"]) is None and weakest_controller_text(
+        certs["model"]) is None
+    doc = cert.to_json_dict()
+    del doc["settings"]["output_lines"]  # a hand-edited file: no phrase, no error
+    assert weakest_controller(Certificate.from_json_dict(doc)) is None
+
+
+def test_certify_prints_the_weakest_controller(net, tmp_path, capsys):
+    """certify's line is the file's weakest_controller_text with the generalized saturation;
+    with the local sector there is no line."""
+    save_weights(net, tmp_path / "w.npz")
+    for sat in ("generalized", "model"):
+        code, out, err = run_cli(capsys, "certify", "--scheme", "etc", "--with-sector",
+                                 "--saturation", sat,
+                                 "--weights", str(tmp_path / "w.npz"), "--delta-rho",
+                                 str(WIDE if sat == "generalized" else 0.3),
+                                 "--vartheta-max", "2", "--saturation-rounds", "2",
+                                 "--json", str(tmp_path / "c.json"))
+        assert code == 0, out + err
+        lines = [t for t in out.splitlines() if t.startswith("weakest controller (gs1): ")]
+        doc = json.loads((tmp_path / "c.json").read_text())
+        if sat == "model":
+            assert lines == []
+        else:
+            text = weakest_controller_text(Certificate.from_json_dict(doc))
+            assert lines == [f"weakest controller (gs1): {text}"]
 
 
 def test_the_file_is_rechecked_and_b0_is_needed(certs, net, tmp_path, capsys):

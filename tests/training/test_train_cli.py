@@ -221,6 +221,7 @@ def test_the_final_stage_certifies_with_its_saturation_rounds(quick_run, tmp_pat
     assert rounds == [3, 3]
     line, = [t for t in text.splitlines() if t.startswith("final certificate (from scratch)")]
     assert "; binding: " in line  # what limits it, from the duals (certify's line)
+    assert "weakest controller" not in line  # the local sector: no (gs1), no phrase
 
 
 def test_resume_with_other_inputs_starts_the_final_stage_anew(quick_run, tmp_path,
