@@ -348,7 +348,8 @@ def polytope_max(C, W1, p_bar):
     with ``y = W_S^{-T} C_r``, so ``C_r x <= |y|^T p_bar_S`` on the polytope; the minimum over
     all ``S`` is the LP's optimal value (a basic optimal dual solution has ``n`` non-zeros).
     Nearly singular subsets are skipped (they give no finite bound); the result is widened by
-    a few eps for rounding. ``inf`` where no subset is invertible (the polytope is unbounded).
+    a few eps for rounding. ``inf`` where no subset is invertible, or ``W_1`` has fewer
+    than ``n`` rows (the polytope is unbounded).
 
     Args:
         C: ``(r, n)`` directions. W1: ``(a_1, n)``. p_bar: ``(a_1,)`` positive radii.
@@ -363,6 +364,8 @@ def polytope_max(C, W1, p_bar):
                            f"C({a1}, {n}) = {comb(a1, n)}; bound over the box instead")
     dtype = jnp.result_type(C, W1, p_bar)
     C, W1 = jnp.asarray(C, dtype), W1.astype(dtype)
+    if a1 < n:  # fewer rows than states: no subset, the polytope is unbounded
+        return jnp.full(C.shape[:1], jnp.inf, dtype)
     p_bar = jnp.broadcast_to(jnp.asarray(p_bar, dtype), (a1,))
     S = _subsets(a1, n)
     WS = W1[S]  # (K, n, n)

@@ -98,6 +98,24 @@ def test_polytope_max_is_the_lp_value(seed, n, rows):
         assert got[r] <= lp.value + 1e-6 * (1 + abs(lp.value))  # ... and the optimum
 
 
+
+def test_a_first_layer_narrower_than_the_state_bounds_over_the_strip():
+    """One first-layer neuron for two states: the region is the strip ``|w x| <= p_bar``, no
+    direction but ``w``'s is bounded (polytope_max: inf), and crown falls back to the box
+    bound, which contains sampled pre-activations (it raised on an empty min before)."""
+    W1 = np.array([[-0.08, -0.015]])
+    assert np.all(np.isinf(np.asarray(polytope_max(np.eye(2), W1, np.array([0.3])))))
+    net = network_from_weights([W1, np.array([[2.0], [-1.0]]), np.array([[1.5, 0.5]])])
+    boxes = crown(net, np.array([0.3]))
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-40.0, 40.0, size=(20000, 2))
+    x = x[np.abs(x @ W1.T)[:, 0] <= 0.3]
+    for box, p in zip(boxes, preactivations(net, jnp.asarray(x))):
+        p = np.asarray(p)
+        assert np.all(p >= np.asarray(box.lower) - SOUND_TOL)
+        assert np.all(p <= np.asarray(box.upper) + SOUND_TOL)
+    assert float(boxes[0].upper[0]) == pytest.approx(0.3)
+
 @NET_PROFILE
 @given(seed=st.integers(0, 2**32 - 1), name=st.sampled_from(ACTIVATION_NAMES),
        n=st.sampled_from([2, 3]), shared=st.booleans())
