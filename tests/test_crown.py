@@ -98,7 +98,6 @@ def test_polytope_max_is_the_lp_value(seed, n, rows):
         assert got[r] <= lp.value + 1e-6 * (1 + abs(lp.value))  # ... and the optimum
 
 
-
 def test_a_first_layer_narrower_than_the_state_bounds_over_the_strip():
     """One first-layer neuron for two states: the region is the strip ``|w x| <= p_bar``, no
     direction but ``w``'s is bounded (polytope_max: inf), and crown falls back to the box
@@ -115,6 +114,7 @@ def test_a_first_layer_narrower_than_the_state_bounds_over_the_strip():
         assert np.all(p >= np.asarray(box.lower) - SOUND_TOL)
         assert np.all(p <= np.asarray(box.upper) + SOUND_TOL)
     assert float(boxes[0].upper[0]) == pytest.approx(0.3)
+
 
 @NET_PROFILE
 @given(seed=st.integers(0, 2**32 - 1), name=st.sampled_from(ACTIVATION_NAMES),
